@@ -1,0 +1,91 @@
+"""Descriptive statistics of trajectory tables (the paper's Table 2), per episode and per group."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+from driverstyle.types import TableError
+
+STAT_KEYS = ("avg_speed", "mean_gap", "total_distance")
+
+
+def episode_stats(table: pd.DataFrame) -> pd.DataFrame:
+    """One row per episode: driver_id, style, source, dt and
+
+    - ``avg_speed`` (m/s): mean speed over the episode's rows;
+    - ``mean_gap`` (m): mean gap over the rows that have a leader (NaN if none has);
+    - ``total_distance`` (m): distance covered over the episode's n·dt seconds, i.e. from the
+      first row to one step after the last (position[-1] − position[0] + speed[-1]·dt);
+    - ``collision`` (bool): the episode ended in a collision (``collision`` column, or a zero
+      gap when the table has no such column).
+    """
+    grouped = table.groupby("episode_id", sort=False)
+    first = grouped.first()
+    last = grouped.last()
+    n = grouped.size()
+    dt = (last["t"] - first["t"]) / (n - 1).where(n > 1, np.nan)
+    dt = dt.fillna(0.0)
+    if "collision" in table.columns:
+        collided = grouped["collision"].any()
+    else:
+        collided = grouped["gap"].apply(lambda g: bool((g <= 0).any()))
+    out = pd.DataFrame(
+        {
+            "driver_id": first["driver_id"],
+            "style": first["style"] if "style" in table.columns else None,
+            "source": first["source"] if "source" in table.columns else None,
+            "rows": n,
+            "dt": dt,
+            "avg_speed": grouped["speed"].mean(),
+            "mean_gap": grouped["gap"].mean(),
+            "total_distance": last["position"] - first["position"] + last["speed"] * dt,
+            "collision": collided.astype(bool),
+        }
+    )
+    out.index.name = "episode_id"
+    return out.reset_index()
+
+
+def group_stats(table: pd.DataFrame, by: str = "style") -> list[dict]:
+    """Statistics per group (``by`` = ``style`` or ``driver``), as ``stats --json`` prints them.
+
+    Each figure is the mean over the group's episodes of the per-episode figure; ``*_std`` keys
+    (the standard deviation over episodes) are added for readers who want the spread.
+    """
+    if by not in ("style", "driver"):
+        raise TableError(f"cannot group by {by!r}; valid: style, driver")
+    column = "driver_id" if by == "driver" else "style"
+    eps = episode_stats(table)
+    if column == "style" and eps["style"].isna().all():
+        raise TableError("the table has no 'style' column; use --by driver")
+    rows = []
+    for group, g in eps.groupby(column, sort=True):
+        row = {"group": str(group), "episodes": int(len(g))}
+        for key in STAT_KEYS:
+            values = g[key].dropna()
+            row[key] = float(values.mean()) if len(values) else None
+        row["collisions"] = int(g["collision"].sum())
+        for key in STAT_KEYS:
+            values = g[key].dropna()
+            row[f"{key}_std"] = float(values.std(ddof=0)) if len(values) else None
+        rows.append(row)
+    return rows
+
+
+def format_stats(rows: list[dict], by: str) -> str:
+    """A readable table of :func:`group_stats` output."""
+    header = f"{by:<16} {'episodes':>8} {'avg speed m/s':>16} {'mean gap m':>16} {'total distance m':>18} {'collisions':>10}"
+    lines = [header, "-" * len(header)]
+
+    def cell(row, key, width):
+        if row[key] is None:
+            return f"{'—':>{width}}"
+        return f"{row[key]:>{width - 7}.2f} ± {row[key + '_std']:<4.1f}"
+
+    for row in rows:
+        lines.append(
+            f"{row['group']:<16} {row['episodes']:>8} {cell(row, 'avg_speed', 16)} "
+            f"{cell(row, 'mean_gap', 16)} {cell(row, 'total_distance', 18)} {row['collisions']:>10}"
+        )
+    return "\n".join(lines)

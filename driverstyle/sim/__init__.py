@@ -1,0 +1,1 @@
+"""Simulator adapters behind one interface (:mod:`driverstyle.sim.base`)."""

@@ -1,0 +1,165 @@
+"""The interface every simulator adapter implements, and the episode loop that records rows.
+
+The policy never sees a simulator: an adapter reports :class:`FollowerState` for the vehicles it
+tracks (the trajectory table's columns) and takes accelerations back. :func:`run_episode` turns
+that exchange into rows of the trajectory table, the same for every simulator.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+import pandas as pd
+
+from driverstyle.scenario import EpisodeSpec
+from driverstyle.types import GAP_RANGE
+
+
+@dataclass(frozen=True)
+class TrafficState:
+    """All vehicles on one edge at one instant, one array entry per vehicle (SI units).
+
+    ``position`` is the front bumper along the edge. The ``idm_*`` arrays are each vehicle's own
+    IDM parameters, which MOBIL uses to predict the accelerations of everybody involved.
+    """
+
+    lane: np.ndarray  # int, 0 = rightmost
+    position: np.ndarray  # m
+    speed: np.ndarray  # m/s
+    length: np.ndarray  # m
+    idm_accel: np.ndarray  # m/s²
+    idm_decel: np.ndarray  # m/s²
+    idm_tau: np.ndarray  # s
+    idm_min_gap: np.ndarray  # m
+    idm_desired_speed: np.ndarray  # m/s
+    idm_delta: np.ndarray
+
+
+def neighbours(state: TrafficState, lane: np.ndarray, pos: np.ndarray, exclude: np.ndarray):
+    """Leader and follower indices (-1 when none) in ``lane`` of a vehicle at front bumper ``pos``.
+
+    A vehicle whose front bumper is ahead of ``pos`` is a leader; ``exclude`` (the querying
+    vehicle itself) is never its own neighbour.
+    """
+    leader = np.full(len(pos), -1)
+    follower = np.full(len(pos), -1)
+    for ln in np.unique(lane):
+        members = np.flatnonzero(state.lane == ln)
+        order = members[np.argsort(state.position[members], kind="stable")]
+        sorted_pos = state.position[order]
+        q = np.flatnonzero(lane == ln)
+        # Leader: the first vehicle at or ahead of pos; follower: the last at or behind it.
+        # Either may be the querying vehicle itself, in which case its neighbour is one further.
+        for side, step, target in (("left", 1, leader), ("right", -1, follower)):
+            k = np.searchsorted(sorted_pos, pos[q], side=side)
+            k = k if side == "left" else k - 1
+            inside = (k >= 0) & (k < len(order))
+            cand = np.where(inside, order[np.clip(k, 0, len(order) - 1)], -1)
+            is_self = cand == exclude[q]
+            k2 = k + step
+            inside2 = (k2 >= 0) & (k2 < len(order))
+            cand2 = np.where(inside2, order[np.clip(k2, 0, len(order) - 1)], -1)
+            target[q] = np.where(is_self, cand2, cand)
+    return leader, follower
+
+
+
+
+def gaps_to_leaders(state: TrafficState, who: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Bumper-to-bumper gap (m) and leader speed (m/s) of vehicles ``who`` in their own lane;
+    NaN for both when there is no leader within :data:`GAP_RANGE`."""
+    who = np.asarray(who, dtype=int)
+    lead, _ = neighbours(state, state.lane[who], state.position[who], who)
+    f = np.clip(lead, 0, None)
+    gap = np.where(lead >= 0, state.position[f] - state.length[f] - state.position[who], np.nan)
+    far = ~(gap <= GAP_RANGE)
+    return np.where(far, np.nan, gap), np.where(far, np.nan, state.speed[f])
+
+
+@dataclass(frozen=True)
+class FollowerState:
+    """What a simulator reports about the vehicles it tracks, at one instant (SI units)."""
+
+    t: float  # s since the start of the episode
+    vehicle_ids: tuple[str, ...]
+    position: np.ndarray  # m travelled since t = 0
+    lane: np.ndarray  # int, 0 = rightmost
+    speed: np.ndarray  # m/s
+    gap: np.ndarray  # m bumper to bumper, NaN without a leader within GAP_RANGE
+    leader_speed: np.ndarray  # m/s, NaN without a leader
+    collided: np.ndarray  # bool, in a collision during the step that led here
+
+
+#: A controller maps the tracked vehicles' state to their accelerations (m/s²).
+Controller = Callable[[FollowerState], np.ndarray]
+
+
+class Simulator(ABC):
+    """A simulator adapter: a context manager whose :meth:`close` may be called any number of times."""
+
+    name: str  # the table's ``source``
+    dt: float  # s
+
+    @abstractmethod
+    def reset(self, spec: EpisodeSpec, *, tracked: tuple[str, ...] = ("ego",), controlled: bool = False) -> FollowerState:
+        """Start the episode ``spec``; report the ``tracked`` vehicles at t = 0.
+
+        With ``controlled`` the tracked vehicles take their accelerations from :meth:`step` and
+        nothing in the simulator overrides them; otherwise the simulator's own models drive.
+        """
+
+    @abstractmethod
+    def step(self, accel: np.ndarray | None = None) -> FollowerState:
+        """Advance by ``dt``, applying ``accel`` (m/s², one per tracked vehicle) when controlled."""
+
+    @abstractmethod
+    def close(self) -> None:
+        """Release the simulator. Idempotent."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def run_episode(
+    sim: Simulator,
+    spec: EpisodeSpec,
+    *,
+    tracked: tuple[str, ...] = ("ego",),
+    controller: Controller | None = None,
+) -> pd.DataFrame:
+    """Run ``spec`` for its duration and return the tracked vehicles' rows.
+
+    ``accel`` is the executed acceleration, (speed[t+dt] − speed[t]) / dt, so the contract
+    speed[t+dt] = max(0, speed[t] + accel[t]·dt) holds whoever drove. A vehicle that collides is
+    recorded up to the row whose step ended in the collision (``collision`` True) and dropped.
+    """
+    n_steps = int(round(spec.duration / sim.dt))
+    state = sim.reset(spec, tracked=tracked, controlled=controller is not None)
+    alive = np.ones(len(tracked), dtype=bool)
+    columns: dict[str, list] = {k: [] for k in ("vehicle", "t", "position", "lane", "speed", "gap", "leader_speed", "accel", "collision")}
+    for _ in range(n_steps):
+        accel = None if controller is None else np.asarray(controller(state), dtype=float)
+        nxt = sim.step(accel)
+        keep = np.flatnonzero(alive)
+        columns["vehicle"].extend(np.asarray(tracked)[keep])
+        columns["t"].extend(np.full(keep.size, state.t))
+        for name in ("position", "lane", "speed", "leader_speed"):
+            columns[name].extend(getattr(state, name)[keep])
+        # A collision shows as overlap in the next state; the row before it carries the flag.
+        columns["gap"].extend(np.maximum(state.gap[keep], 0.0))
+        columns["accel"].extend((nxt.speed[keep] - state.speed[keep]) / sim.dt)
+        columns["collision"].extend(nxt.collided[keep])
+        alive &= ~nxt.collided
+        state = nxt
+        if not alive.any():
+            break
+    frame = pd.DataFrame(columns)
+    frame["t"] = np.round(frame["t"].to_numpy(dtype=float), 9)
+    frame["lane"] = frame["lane"].astype("int64")
+    return frame

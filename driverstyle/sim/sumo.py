@@ -1,0 +1,314 @@
+"""All SUMO access of driverstyle: the libsumo adapter, routes files, the binary's path.
+
+libsumo runs one simulation per process, so at most one :class:`SumoSim` may be open at a time.
+Each episode is a plain SUMO run (``car_following.sumocfg`` plus a routes file written from the
+:class:`~driverstyle.scenario.EpisodeSpec`), so ``sumo`` itself can replay exactly the same inputs.
+
+Per step the adapter reads every vehicle's lane, position and speed from one batch of
+subscription results, lets MOBIL (:mod:`driverstyle.sim.mobil`) decide the background's lane
+changes, and applies them with ``changeLane``; SUMO's own lane-change model is switched off.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+from xml.sax.saxutils import quoteattr
+
+import numpy as np
+
+from driverstyle.scenario import EpisodeSpec, MobilParams, Scenario, VehicleSpec
+from driverstyle.sim.base import FollowerState, Simulator, TrafficState, gaps_to_leaders
+from driverstyle.idm import idm_accel
+from driverstyle.sim.mobil import mobil_decisions
+from driverstyle.types import DriverstyleError, SimulationError
+
+# Lane-change modes (TraCI bit sets). 0: no lane change at all, none by TraCI requests either
+# (the ego and the leader); 256: no change on SUMO's own initiative, TraCI requests honoured but
+# never into an immediate collision (the MOBIL-driven background).
+LANE_CHANGE_MODE_NONE = 0
+LANE_CHANGE_MODE_TRACI_ONLY = 0b01_00_00_00_00
+# Speed mode 0: none of SUMO's checks (safe speed, max accel/decel) override setSpeed, so a
+# controlled vehicle's collisions are its controller's own.
+SPEED_MODE_RAW = 0
+LANE_CHANGE_HOLD = 1.0  # s a requested lane is held; SUMO's model is off, so it stays anyway
+
+_active: "SumoSim | None" = None  # libsumo keeps one simulation per process
+
+
+def sumo_binary(name: str = "sumo") -> str:
+    """Path of a SUMO binary (``sumo``, ``netconvert``...) from the eclipse-sumo package."""
+    _ensure_sumo_home()
+    import sumolib
+
+    return sumolib.checkBinary(name)
+
+
+def _ensure_sumo_home() -> None:
+    # The PyPI packages need no SUMO_HOME, but SUMO then warns on every start; point it at them.
+    if "SUMO_HOME" not in os.environ:
+        try:
+            import sumo
+
+            os.environ["SUMO_HOME"] = sumo.SUMO_HOME
+        except ImportError:  # pragma: no cover - eclipse-sumo is a dependency
+            pass
+
+
+def _speed_factor(desired_speed: float, speed_limit: float) -> float:
+    # SUMO's IDM desires speedFactor × the lane's limit, so v0 is set through the speed factor
+    # (speedDev 0: no random draw); maxSpeed stays the physical maximum.
+    return desired_speed / speed_limit
+
+
+def _vtype_xml(type_id: str, v: VehicleSpec, speed_limit: float) -> str:
+    p = v.idm
+    # SUMO refuses a departSpeed above the desired speed; such a vehicle departs with a factor
+    # that admits it, and the adapter lowers it to v0 right after insertion.
+    factor = _speed_factor(max(p.desired_speed, v.speed), speed_limit)
+    return (
+        f'    <vType id={quoteattr(type_id)} carFollowModel="IDM" accel="{p.accel:.6g}" '
+        f'decel="{p.decel:.6g}" tau="{p.tau:.6g}" minGap="{p.min_gap:.6g}" '
+        f'delta="{p.delta:.6g}" length="{v.length:.6g}" speedFactor="{factor:.8g}" speedDev="0" '
+        f'emergencyDecel="9" laneChangeModel="LC2013" lcOvertakeRight="1" lcCooperative="0" lcSpeedGain="0" lcKeepRight="0"/>\n'
+    )
+
+
+def write_routes(spec: EpisodeSpec, scenario: Scenario, path: str | Path) -> Path:
+    """Write the episode as a SUMO routes file: one vType (IDM) and one vehicle per vehicle."""
+    path = Path(path)
+    lines = ['<?xml version="1.0" encoding="UTF-8"?>\n', f"<!-- episode seed {spec.seed} -->\n<routes>\n"]
+    for v in spec.vehicles:
+        lines.append(_vtype_xml(f"t_{v.vehicle_id}", v, scenario.speed_limit))
+    lines.append(f'    <route id="main" edges={quoteattr(scenario.edge)}/>\n')
+    for v in spec.vehicles:
+        lines.append(
+            f"    <vehicle id={quoteattr(v.vehicle_id)} type={quoteattr('t_' + v.vehicle_id)} "
+            f'route="main" depart="0" departLane="{v.lane}" departPos="{v.position:.4f}" '
+            f'departSpeed="{v.speed:.4f}" insertionChecks="none"/>\n'
+        )
+    lines.append("</routes>\n")
+    path.write_text("".join(lines))
+    return path
+
+
+class SumoSim(Simulator):
+    """The ``car_following``-type scenarios in SUMO through libsumo, with MOBIL background traffic.
+
+    >>> with SumoSim(scenario) as sim:          # doctest: +SKIP
+    ...     table = run_episode(sim, spec)
+    """
+
+    name = "sumo"
+
+    def __init__(self, scenario: Scenario, *, mobil: MobilParams | None = None) -> None:
+        global _active
+        if _active is not None and not _active._closed:
+            raise DriverstyleError("libsumo runs one simulation per process: close the open SumoSim first")
+        self.scenario = scenario
+        self.mobil = mobil or scenario.mobil
+        self.dt = scenario.step_length
+        self._tmp = tempfile.TemporaryDirectory(prefix="driverstyle-sumo-")
+        self._started = False
+        self._closed = False
+        self.lane_changes = 0  # background lane changes applied in the current episode
+        # Executed background lane changes: (t s, vehicle, from lane, to lane, the new
+        # follower's IDM acceleration right after the change, m/s²).
+        self.lane_change_log: list[tuple[float, str, int, int, float]] = []
+        _active = self
+
+    # ----------------------------------------------------------------------------------------
+
+    def _args(self, routes: Path, seed: int, duration: float) -> list[str]:
+        return [
+            "-c", str(self.scenario.sumocfg),
+            "-r", str(routes),
+            "--seed", str(int(seed) % 2**31),
+            "--end", f"{duration + 10 * self.dt:.3f}",
+        ]
+
+    def reset(self, spec: EpisodeSpec, *, tracked: tuple[str, ...] = ("ego",), controlled: bool = False) -> FollowerState:
+        import libsumo
+
+        if self._closed:
+            raise DriverstyleError("this SumoSim is closed")
+        if abs(spec.step_length - self.dt) > 1e-9:
+            raise SimulationError(f"episode step {spec.step_length} s differs from the scenario's {self.dt} s")
+        routes = write_routes(spec, self.scenario, Path(self._tmp.name) / "episode.rou.xml")
+        args = self._args(routes, spec.seed, spec.duration)
+        _ensure_sumo_home()
+        if self._started:
+            libsumo.load(args)
+        else:
+            libsumo.start([sumo_binary("sumo"), *args])
+            self._started = True
+        libsumo.simulationStep()  # inserts every vehicle (depart=0) at its departPos and speed
+        present = set(libsumo.vehicle.getIDList())
+        missing = [v.vehicle_id for v in spec.vehicles if v.vehicle_id not in present]
+        if missing:
+            raise SimulationError(
+                f"SUMO could not insert {len(missing)} vehicle(s) of episode seed {spec.seed} "
+                f"({', '.join(missing[:5])}); increase background.min_spacing"
+            )
+        self._t0 = libsumo.simulation.getTime()
+        self._spec = spec
+        self._ids = [v.vehicle_id for v in spec.vehicles]
+        self._index = {vid: i for i, vid in enumerate(self._ids)}
+        self._tracked = tuple(tracked)
+        for vid in self._tracked:
+            if vid not in self._index:
+                raise SimulationError(f"tracked vehicle {vid!r} is not in the episode")
+        self._tracked_idx = np.array([self._index[v] for v in self._tracked])
+        self._controlled = controlled
+        n = len(self._ids)
+        self._length = np.array([v.length for v in spec.vehicles])
+        self._idm = {
+            name: np.array([getattr(v.idm, name) for v in spec.vehicles])
+            for name in ("accel", "decel", "tau", "min_gap", "desired_speed", "delta")
+        }
+        self._mobil_ok = np.array([v.lane_changes for v in spec.vehicles]) & ~np.isin(np.arange(n), self._tracked_idx)
+        # Each vehicle decides every decision_interval s, at its own phase (from the episode seed).
+        phase_rng = np.random.default_rng([spec.seed, 0x4D4F42])
+        self._next_decision = phase_rng.uniform(0.0, self.mobil.decision_interval, n)
+        variables = [libsumo.VAR_LANE_INDEX, libsumo.VAR_LANEPOSITION, libsumo.VAR_SPEED]
+        for vid, v in zip(self._ids, spec.vehicles):
+            libsumo.vehicle.subscribe(vid, variables)
+            keeps_lane = not v.lane_changes or vid in self._tracked
+            libsumo.vehicle.setLaneChangeMode(vid, LANE_CHANGE_MODE_NONE if keeps_lane else LANE_CHANGE_MODE_TRACI_ONLY)
+            if v.speed > v.idm.desired_speed:
+                libsumo.vehicle.setSpeedFactor(vid, _speed_factor(v.idm.desired_speed, self.scenario.speed_limit))
+            if controlled and vid in self._tracked:
+                libsumo.vehicle.setSpeedMode(vid, SPEED_MODE_RAW)
+        self.lane_changes = 0
+        self.lane_change_log = []
+        self._pending: list[tuple[float, int, int, int]] = []
+        self._start_pos = np.array([v.position for v in spec.vehicles])[self._tracked_idx]
+        self._present = np.ones(n, dtype=bool)
+        self._read_state()
+        return self._follower_state(np.zeros(len(self._tracked), dtype=bool))
+
+    def _read_state(self) -> None:
+        import libsumo
+
+        results = libsumo.vehicle.getAllSubscriptionResults()
+        n = len(self._ids)
+        lane = np.full(n, -1, dtype=int)
+        pos = np.full(n, np.nan)
+        speed = np.full(n, np.nan)
+        lane_key, pos_key, speed_key = libsumo.VAR_LANE_INDEX, libsumo.VAR_LANEPOSITION, libsumo.VAR_SPEED
+        index = self._index
+        for vid, r in results.items():
+            i = index[vid]
+            lane[i] = r[lane_key]
+            pos[i] = r[pos_key]
+            speed[i] = r[speed_key]
+        self._present = lane >= 0  # vehicles that ran off the end of the road are gone
+        self._lane, self._pos, self._speed = lane, pos, speed
+
+    def traffic_state(self) -> tuple[TrafficState, np.ndarray]:
+        """The vehicles still on the road, and their indices in the episode's vehicle list."""
+        keep = np.flatnonzero(self._present)
+        state = TrafficState(
+            lane=self._lane[keep],
+            position=self._pos[keep],
+            speed=self._speed[keep],
+            length=self._length[keep],
+            **{f"idm_{k}": v[keep] for k, v in self._idm.items()},
+        )
+        return state, keep
+
+    def _follower_state(self, collided: np.ndarray) -> FollowerState:
+        import libsumo
+
+        state, keep = self.traffic_state()
+        where = np.searchsorted(keep, self._tracked_idx)
+        on_road = self._present[self._tracked_idx]
+        gap, leader_speed = gaps_to_leaders(state, np.where(on_road, where, 0))
+        return FollowerState(
+            t=round(libsumo.simulation.getTime() - self._t0, 9),
+            vehicle_ids=self._tracked,
+            position=self._pos[self._tracked_idx] - self._start_pos,
+            lane=self._lane[self._tracked_idx],
+            speed=self._speed[self._tracked_idx],
+            gap=np.where(on_road, gap, np.nan),
+            leader_speed=np.where(on_road, leader_speed, np.nan),
+            collided=collided,
+        )
+
+    def _lane_change_step(self, t: float) -> None:
+        import libsumo
+
+        due = self._mobil_ok & self._present & (self._next_decision <= t + 1e-9)
+        if not due.any():
+            return
+        self._next_decision[due] += self.mobil.decision_interval
+        state, keep = self.traffic_state()
+        local = np.flatnonzero(due[keep])
+        movers, lanes = mobil_decisions(state, local, self.mobil, self.scenario.lanes)
+        self.lane_changes += len(movers)
+        for m, ln in zip(movers, lanes):
+            libsumo.vehicle.changeLane(self._ids[keep[m]], int(ln), LANE_CHANGE_HOLD)
+            self._pending.append((t, keep[m], int(state.lane[m]), int(ln)))
+
+    def _audit_lane_changes(self) -> None:
+        """Log each executed change with the braking its new follower needs, read from SUMO
+        itself (getFollower), independently of the MOBIL code that decided it."""
+        import libsumo
+
+        still = []
+        for t, i, old, new in self._pending:
+            if not self._present[i]:
+                continue
+            if self._lane[i] != new:
+                if t + LANE_CHANGE_HOLD > libsumo.simulation.getTime() - self._t0:
+                    still.append((t, i, old, new))
+                continue
+            vid = self._ids[i]
+            follower, dist = libsumo.vehicle.getFollower(vid)
+            acc = 0.0
+            if follower and follower in self._index:
+                j = self._index[follower]
+                gap = dist + self._idm["min_gap"][j]  # getFollower's distance excludes the follower's minGap
+                acc = float(
+                    idm_accel(self._speed[j], gap, self._speed[i], **{k: v[j] for k, v in self._idm.items()})
+                )
+            self.lane_change_log.append((t, vid, old, new, acc))
+        self._pending = still
+
+    def step(self, accel: np.ndarray | None = None) -> FollowerState:
+        import libsumo
+
+        t = libsumo.simulation.getTime() - self._t0
+        if self._controlled:
+            if accel is None or len(accel) != len(self._tracked):
+                raise SimulationError(f"step() needs one acceleration per tracked vehicle ({len(self._tracked)})")
+            speed = self._speed[self._tracked_idx]
+            target = np.maximum(0.0, speed + np.asarray(accel, dtype=float) * self.dt)
+            for vid, v, ok in zip(self._tracked, target, self._present[self._tracked_idx]):
+                if ok:
+                    libsumo.vehicle.setSpeed(vid, float(v))
+        self._lane_change_step(t)
+        libsumo.simulationStep()
+        colliding = set(libsumo.simulation.getCollidingVehiclesIDList())
+        self._read_state()
+        if self._pending:
+            self._audit_lane_changes()
+        collided = np.array([vid in colliding for vid in self._tracked], dtype=bool)
+        return self._follower_state(collided)
+
+    def close(self) -> None:
+        global _active
+        if self._closed:
+            return
+        self._closed = True
+        if self._started:
+            import libsumo
+
+            try:
+                libsumo.close()
+            except Exception:  # noqa: BLE001 - closing twice or after a crash is not an error
+                pass
+        self._tmp.cleanup()
+        if _active is self:
+            _active = None

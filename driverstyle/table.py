@@ -1,0 +1,137 @@
+"""The trajectory table: the one reader, validator and writer every command uses.
+
+Parquet (CSV accepted on input and output by suffix). One row per vehicle per time step; the
+columns and their units are in :data:`driverstyle.types.REQUIRED_COLUMNS` and DESIGN.md.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from driverstyle.types import OPTIONAL_COLUMNS, REQUIRED_COLUMNS, TableError
+
+DT_TOLERANCE = 1e-6  # s; steps within an episode may differ by float rounding only
+SUFFIXES = (".parquet", ".pq", ".csv")
+
+
+def _first_bad(frame: pd.DataFrame, mask: np.ndarray) -> str:
+    i = int(np.flatnonzero(mask)[0])
+    row = frame.iloc[i]
+    return f"row {i} (episode {row['episode_id']!r}, t={row['t']})"
+
+
+def validate_table(frame: pd.DataFrame, source: str = "table") -> pd.DataFrame:
+    """Check ``frame`` against the contract and return it with canonical dtypes, sorted by
+    episode and time. Raises :class:`TableError` naming ``source``, the column and the first bad row.
+    """
+    missing = [c for c in REQUIRED_COLUMNS if c not in frame.columns]
+    if missing:
+        raise TableError(f"{source}: missing required column(s) {', '.join(missing)}; required: {', '.join(REQUIRED_COLUMNS)}")
+    if len(frame) == 0:
+        raise TableError(f"{source}: the table has no rows")
+    frame = frame.copy()
+    for col, kind in {**REQUIRED_COLUMNS, **OPTIONAL_COLUMNS}.items():
+        if col not in frame.columns:
+            continue
+        if kind == "str":
+            if frame[col].isna().any():
+                raise TableError(f"{source}: column {col!r} is empty at row {int(np.flatnonzero(frame[col].isna().to_numpy())[0])}")
+            frame[col] = frame[col].astype(str)
+        elif kind == "bool":
+            frame[col] = frame[col].fillna(False).astype(bool)
+        else:
+            try:
+                values = pd.to_numeric(frame[col], errors="raise").astype(float)
+            except (ValueError, TypeError):
+                bad = pd.to_numeric(frame[col], errors="coerce").isna() & frame[col].notna()
+                raise TableError(f"{source}: column {col!r} is not numeric at row {int(np.flatnonzero(bad)[0])}") from None
+            frame[col] = values
+    for col in ("t", "position", "speed", "accel"):
+        bad = ~np.isfinite(frame[col].to_numpy())
+        if bad.any():
+            raise TableError(f"{source}: column {col!r} has NaN or inf at {_first_bad(frame, bad)}")
+    bad = frame["lane"].isna().to_numpy() | (frame["lane"].to_numpy() % 1 != 0)
+    if bad.any():
+        raise TableError(f"{source}: column 'lane' must hold whole numbers, bad at {_first_bad(frame, bad)}")
+    frame["lane"] = frame["lane"].astype("int64")
+    if (frame["speed"] < 0).any():
+        raise TableError(f"{source}: column 'speed' is negative at {_first_bad(frame, (frame['speed'] < 0).to_numpy())}")
+    gap = frame["gap"].to_numpy()
+    bad = gap < 0
+    if bad.any():
+        raise TableError(f"{source}: column 'gap' is negative at {_first_bad(frame, bad)}")
+    bad = np.isnan(gap) != np.isnan(frame["leader_speed"].to_numpy())
+    if bad.any():
+        raise TableError(f"{source}: 'gap' and 'leader_speed' must be NaN together (no leader), not at {_first_bad(frame, bad)}")
+
+    # Within an episode: one driver, strictly increasing t in file order, one constant step.
+    drivers = frame.groupby("episode_id", sort=False)["driver_id"].nunique()
+    if (drivers > 1).any():
+        raise TableError(f"{source}: episode {drivers.index[drivers > 1][0]!r} has more than one driver_id")
+    # A stable sort groups each episode's rows and keeps their order in the file.
+    frame = frame.iloc[np.argsort(frame["episode_id"].to_numpy(), kind="stable")].reset_index(drop=True)
+    ep = frame["episode_id"].to_numpy()
+    dt = np.diff(frame["t"].to_numpy())
+    same = ep[1:] == ep[:-1]
+    bad = same & (dt <= 0)
+    if bad.any():
+        raise TableError(f"{source}: column 't' is not increasing within the episode at {_first_bad(frame, np.r_[False, bad])}")
+    first_dt = pd.Series(np.where(same, dt, np.nan)).groupby(ep[1:]).transform("first").to_numpy()
+    bad = same & (np.abs(dt - first_dt) > DT_TOLERANCE)
+    if bad.any():
+        raise TableError(f"{source}: the time step varies within the episode at {_first_bad(frame, np.r_[False, bad])}")
+    return frame
+
+
+def read_table(path: str | Path) -> pd.DataFrame:
+    """Read and validate a trajectory table (Parquet or CSV)."""
+    path = Path(path)
+    if not path.is_file():
+        raise TableError(f"{path}: no such file")
+    try:
+        if path.suffix.lower() == ".csv":
+            frame = pd.read_csv(path)
+        else:
+            frame = pd.read_parquet(path)
+    except Exception as exc:  # noqa: BLE001 - any parse failure is the file's fault
+        kind = "CSV" if path.suffix.lower() == ".csv" else "Parquet"
+        raise TableError(f"{path}: not a readable {kind} trajectory table ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})") from None
+    return validate_table(frame, str(path))
+
+
+def check_output_path(path: str | Path, suffixes: tuple[str, ...] = SUFFIXES) -> Path:
+    """Fail before any work when an output path cannot be written."""
+    path = Path(path)
+    if path.suffix.lower() not in suffixes:
+        raise TableError(f"{path}: output must end in one of {', '.join(suffixes)}")
+    if not path.parent.exists() and str(path.parent) != "":
+        raise TableError(f"{path}: folder {path.parent} does not exist")
+    return path
+
+
+def atomic_write(path: str | Path, write) -> Path:
+    """Call ``write(tmp_path)`` then rename onto ``path``: a killed run leaves no half file."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent if str(path.parent) else ".")
+    os.close(fd)
+    try:
+        write(Path(tmp))
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def write_table(frame: pd.DataFrame, path: str | Path) -> Path:
+    """Validate ``frame`` and write it atomically; the format follows the suffix."""
+    path = check_output_path(path)
+    frame = validate_table(frame, str(path))
+    if path.suffix.lower() == ".csv":
+        return atomic_write(path, lambda tmp: frame.to_csv(tmp, index=False))
+    return atomic_write(path, lambda tmp: frame.to_parquet(tmp, index=False))
