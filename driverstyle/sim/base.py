@@ -17,6 +17,8 @@ import pandas as pd
 from driverstyle.scenario import EpisodeSpec
 from driverstyle.types import GAP_RANGE
 
+_LANE_KEY = 1e7  # m; longer than any road, so (lane, position) sorts as one number
+
 
 @dataclass(frozen=True)
 class TrafficState:
@@ -38,42 +40,46 @@ class TrafficState:
     idm_delta: np.ndarray
 
 
+class LaneIndex:
+    """All vehicles sorted once by (lane, position), to answer many neighbour queries."""
+
+    def __init__(self, state: TrafficState) -> None:
+        self.state = state
+        self.n = len(state.lane)
+        key = state.lane * _LANE_KEY + state.position
+        self.order = np.argsort(key, kind="stable")
+        self.sorted_key = key[self.order]
+        self.sorted_lane = state.lane[self.order]
+
+    def _pick(self, k: np.ndarray, step: int, lane: np.ndarray, exclude: np.ndarray) -> np.ndarray:
+        n, order = self.n, self.order
+        k = np.where(order[np.minimum(np.maximum(k, 0), n - 1)] == exclude, k + step, k)
+        kk = np.minimum(np.maximum(k, 0), n - 1)
+        found = (k >= 0) & (k < n) & (self.sorted_lane[kk] == lane)
+        return np.where(found, order[kk], -1)
+
+    def neighbours(self, lane: np.ndarray, pos: np.ndarray, exclude: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Leader and follower indices (-1 when none) in ``lane`` of a vehicle at front bumper
+        ``pos``: the first vehicle at or ahead of ``pos`` and the last at or behind it.
+        ``exclude`` (the querying vehicle itself) is never its own neighbour."""
+        if self.n == 0:
+            return np.full(len(pos), -1), np.full(len(pos), -1)
+        query = lane * _LANE_KEY + pos
+        leader = self._pick(np.searchsorted(self.sorted_key, query, side="left"), 1, lane, exclude)
+        follower = self._pick(np.searchsorted(self.sorted_key, query, side="right") - 1, -1, lane, exclude)
+        return leader, follower
+
+
 def neighbours(state: TrafficState, lane: np.ndarray, pos: np.ndarray, exclude: np.ndarray):
-    """Leader and follower indices (-1 when none) in ``lane`` of a vehicle at front bumper ``pos``.
-
-    A vehicle whose front bumper is ahead of ``pos`` is a leader; ``exclude`` (the querying
-    vehicle itself) is never its own neighbour.
-    """
-    leader = np.full(len(pos), -1)
-    follower = np.full(len(pos), -1)
-    for ln in np.unique(lane):
-        members = np.flatnonzero(state.lane == ln)
-        order = members[np.argsort(state.position[members], kind="stable")]
-        sorted_pos = state.position[order]
-        q = np.flatnonzero(lane == ln)
-        # Leader: the first vehicle at or ahead of pos; follower: the last at or behind it.
-        # Either may be the querying vehicle itself, in which case its neighbour is one further.
-        for side, step, target in (("left", 1, leader), ("right", -1, follower)):
-            k = np.searchsorted(sorted_pos, pos[q], side=side)
-            k = k if side == "left" else k - 1
-            inside = (k >= 0) & (k < len(order))
-            cand = np.where(inside, order[np.clip(k, 0, len(order) - 1)], -1)
-            is_self = cand == exclude[q]
-            k2 = k + step
-            inside2 = (k2 >= 0) & (k2 < len(order))
-            cand2 = np.where(inside2, order[np.clip(k2, 0, len(order) - 1)], -1)
-            target[q] = np.where(is_self, cand2, cand)
-    return leader, follower
-
-
-
+    """:meth:`LaneIndex.neighbours` for a single query batch."""
+    return LaneIndex(state).neighbours(lane, pos, exclude)
 
 def gaps_to_leaders(state: TrafficState, who: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Bumper-to-bumper gap (m) and leader speed (m/s) of vehicles ``who`` in their own lane;
     NaN for both when there is no leader within :data:`GAP_RANGE`."""
     who = np.asarray(who, dtype=int)
     lead, _ = neighbours(state, state.lane[who], state.position[who], who)
-    f = np.clip(lead, 0, None)
+    f = np.maximum(lead, 0)
     gap = np.where(lead >= 0, state.position[f] - state.length[f] - state.position[who], np.nan)
     far = ~(gap <= GAP_RANGE)
     return np.where(far, np.nan, gap), np.where(far, np.nan, state.speed[f])

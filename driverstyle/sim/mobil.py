@@ -21,13 +21,13 @@ import numpy as np
 
 from driverstyle.idm import idm_accel
 from driverstyle.scenario import MobilParams
-from driverstyle.sim.base import TrafficState, neighbours
+from driverstyle.sim.base import LaneIndex, TrafficState
 
 
 def _accel(state: TrafficState, who: np.ndarray, front: np.ndarray) -> np.ndarray:
     """IDM acceleration of vehicles ``who`` behind vehicles ``front`` (-1: none); 0 where who is -1."""
-    w = np.clip(who, 0, None)
-    f = np.clip(front, 0, None)
+    w = np.maximum(who, 0)
+    f = np.maximum(front, 0)
     gap = np.where(
         front >= 0, state.position[f] - state.length[f] - state.position[w], np.inf
     )
@@ -77,7 +77,8 @@ def _mobil_round(
     """One vectorised MOBIL pass: who would change, to which lane, with which incentive."""
     pos = state.position[candidates]
     lane = state.lane[candidates]
-    old_lead, old_follow = neighbours(state, lane, pos, candidates)
+    index = LaneIndex(state)
+    old_lead, old_follow = index.neighbours(lane, pos, candidates)
     self_a = _accel(state, candidates, old_lead)
     old_follow_a = _accel(state, old_follow, candidates)
     old_follow_pred_a = _accel(state, old_follow, old_lead)
@@ -90,12 +91,12 @@ def _mobil_round(
         if not valid.any():
             continue
         new_lane_q = np.where(valid, new_lane, lane)
-        new_lead, new_follow = neighbours(state, new_lane_q, pos, candidates)
+        new_lead, new_follow = index.neighbours(new_lane_q, pos, candidates)
         new_follow_a = _accel(state, new_follow, new_lead)
         new_follow_pred_a = _accel(state, new_follow, candidates)
         self_pred_a = _accel(state, candidates, new_lead)
         # Physical room: no overlap with the new leader or the new follower.
-        c, nl, nf = candidates, np.clip(new_lead, 0, None), np.clip(new_follow, 0, None)
+        c, nl, nf = candidates, np.maximum(new_lead, 0), np.maximum(new_follow, 0)
         room = np.where(new_lead >= 0, state.position[nl] - state.length[nl] - state.position[c] > 0, True)
         room &= np.where(new_follow >= 0, state.position[c] - state.length[c] - state.position[nf] > 0, True)
         safe = (new_follow_pred_a >= -params.max_braking_imposed) & (self_pred_a >= -params.max_braking_imposed)
