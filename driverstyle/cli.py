@@ -60,6 +60,82 @@ def _cmd_stats(args) -> int:
     return 0
 
 
+def _cmd_train(args) -> int:
+    from dataclasses import replace
+
+    from driverstyle.learn.model import TrainConfig, save
+    from driverstyle.learn.train import train
+    from driverstyle.table import read_table
+
+    out = Path(args.out)
+    if not out.parent.is_dir():
+        raise _bad_path(out)
+    table = read_table(args.table)
+    overrides = {k: getattr(args, k) for k in ("style_dim", "k", "lr", "style_lr", "epochs", "batch_size", "history", "seed")}
+    # Eq. 6 warm-up epochs only matter with --styles; keep them below a short --epochs.
+    overrides["warmup_epochs"] = max(0, min(TrainConfig().warmup_epochs, args.epochs - 1))
+    config = replace(TrainConfig(), **overrides)
+    model = train(table, algo=args.algo, n_styles=args.styles, config=config, progress=not args.quiet)
+    save(model, out)
+    print(f"wrote {out}: {model.algo}, {len(model.driver_ids)} drivers, {model.n_styles} style vectors")
+    return 0
+
+
+def _bad_path(path: Path):
+    from driverstyle.types import DriverstyleError
+
+    return DriverstyleError(f"{path}: folder {path.parent} does not exist")
+
+
+def _cmd_drive(args) -> int:
+    from driverstyle.drive import drive
+    from driverstyle.learn.model import load
+    from driverstyle.table import check_output_path, write_table
+
+    out = check_output_path(args.out)
+    model = load(args.model)
+    result = drive(
+        model, driver=args.driver, style=args.style, all_drivers=args.all, scenario=args.scenario,
+        episodes=args.episodes, duration=args.duration, seed=args.seed, controlled=args.controlled,
+        sample=args.sample, progress=not args.quiet,
+    )
+    write_table(result.table, out)
+    print(f"wrote {out}: {result.table['episode_id'].nunique()} episodes, {result.collisions} collisions")
+    return 0
+
+
+def _cmd_evaluate(args) -> int:
+    from driverstyle.learn.model import load
+    from driverstyle.learn.train import accel_rmse_per_driver
+    from driverstyle.metrics import episode_stats
+    from driverstyle.table import read_table
+
+    model = load(args.model)
+    table = read_table(args.table)
+    rmse = accel_rmse_per_driver(model, table)
+    eps = episode_stats(table)
+    rows = [
+        {
+            "driver_id": d,
+            "episodes": int((eps["driver_id"] == d).sum()),
+            "accel_rmse": value,
+            # Leader replay (spacing and speed errors in SUMO) arrives with the real-drivers work.
+            "spacing_rmse": None,
+            "spacing_nrmse": None,
+            "speed_rmse": None,
+            "collisions": int(eps.loc[eps["driver_id"] == d, "collision"].sum()),
+        }
+        for d, value in rmse.items()
+    ]
+    if args.json:
+        print(json.dumps(rows, indent=2))
+    else:
+        print(f"{'driver':<20} {'episodes':>8} {'accel RMSE m/s²':>16}")
+        for r in rows:
+            print(f"{r['driver_id']:<20} {r['episodes']:>8} {r['accel_rmse']:>16.3f}")
+    return 0
+
+
 def _cmd_demo(args) -> int:
     from driverstyle.demo import run_demo
 
@@ -92,6 +168,50 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--by", choices=("style", "driver"), default="style", help="group by (default: style)")
     p.add_argument("--json", action="store_true", help="print a JSON list, one object per group")
     p.set_defaults(func=_cmd_stats)
+
+    from driverstyle.learn.model import TrainConfig
+
+    defaults = TrainConfig()
+    p = sub.add_parser("train", help="learn Style BC (one embedding per driver) or plain BC from a table",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("table", help="trajectory table (.parquet or .csv)")
+    p.add_argument("--out", required=True, help="model file to write (model.pt)")
+    p.add_argument("--algo", choices=("stylebc", "bc"), default="stylebc", help="algorithm")
+    p.add_argument("--styles", type=int, default=None, metavar="N",
+                   help="N style vectors chosen per episode by Eq. 6, instead of one per driver id")
+    p.add_argument("--style-dim", type=int, default=defaults.style_dim, help="d, length of a style vector")
+    p.add_argument("--k", type=float, default=defaults.k, help="Eq. 5 soft update: θ_style ← k·θ_style + (1−k)·θ_target")
+    p.add_argument("--lr", type=float, default=defaults.lr, help="learning rate of the networks")
+    p.add_argument("--style-lr", type=float, default=defaults.style_lr, help="learning rate of the style vectors")
+    p.add_argument("--epochs", type=int, default=defaults.epochs, help="passes over the table")
+    p.add_argument("--batch-size", type=int, default=defaults.batch_size, help="rows per minibatch")
+    p.add_argument("--history", type=int, default=defaults.history, help="previous rows in the observation")
+    p.add_argument("--seed", type=int, default=defaults.seed, help="seed of initialisation and shuffling")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_train)
+
+    p = sub.add_parser("drive", help="drive SUMO vehicles with a learned driver's style (libsumo)",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("model", help="model file from train")
+    who = p.add_mutually_exclusive_group(required=True)
+    who.add_argument("--driver", help="one driver id the model knows")
+    who.add_argument("--style", help="every driver of this style")
+    who.add_argument("--all", action="store_true", help="every driver the model knows")
+    p.add_argument("--scenario", default="car_following", help="built-in scenario name or folder")
+    p.add_argument("--episodes", type=int, default=5, help="episodes per driver")
+    p.add_argument("--duration", type=float, default=20.0, help="episode length, s")
+    p.add_argument("--seed", type=int, default=1, help="seed of the episodes' traffic")
+    p.add_argument("--controlled", type=int, default=1, help="vehicles per simulation driven by the policy")
+    p.add_argument("--sample", action="store_true", help="sample actions instead of the mean")
+    p.add_argument("--out", required=True, help="rollouts table (.parquet or .csv)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_drive)
+
+    p = sub.add_parser("evaluate", help="errors of a model per driver on a table (open-loop accel RMSE)")
+    p.add_argument("model", help="model file from train")
+    p.add_argument("table", help="trajectory table (.parquet or .csv)")
+    p.add_argument("--json", action="store_true", help="print a JSON list, one object per driver")
+    p.set_defaults(func=_cmd_evaluate)
 
     p = sub.add_parser("demo", help="the whole pipeline on the built-in scenario at a small size")
     p.add_argument("--out", required=True, help="output folder")

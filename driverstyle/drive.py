@@ -1,0 +1,146 @@
+"""``drive``: SUMO vehicles driven by a learned policy in a chosen driver's style, via libsumo.
+
+Each step the controlled vehicles' accelerations come from one batched forward of the policy,
+each row with its driver's embedding (the mean action, or a sample with ``sample``). SUMO's
+speed checks are off for them (speed mode 0), so their collisions are the policy's own; a
+vehicle that collides is recorded up to that row (``collision`` True) and counted.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+from tqdm.auto import tqdm
+
+from driverstyle.generate import episode_seed
+from driverstyle.learn.observation import features_from_arrays
+from driverstyle.scenario import DEFAULT_SCENARIO, EpisodeSpec, load_scenario
+from driverstyle.sim.base import FollowerState, run_episode
+from driverstyle.sim.sumo import SumoSim
+from driverstyle.types import DriverstyleError, IDMParams, UnknownDriverError
+
+#: The vType a controlled vehicle is inserted with when the model does not know the driver's
+#: true parameters; SUMO never drives it (the policy does), so only its length matters.
+NEUTRAL_IDM = IDMParams(accel=1.5, decel=2.5, tau=1.5, min_gap=2.5, desired_speed=25.0)
+
+
+class PolicyController:
+    """A :data:`~driverstyle.sim.base.Controller` over a trained model, for many vehicles at once.
+
+    Keeps the last ``history`` states so observations with history match the training table's.
+    """
+
+    def __init__(self, model, driver_index: np.ndarray, *, sample: bool = False, rng: np.random.Generator | None = None) -> None:
+        self.model = model
+        self.driver_index = np.asarray(driver_index, dtype=np.int64)
+        self.sample = sample
+        self.rng = rng
+        self.history = int(model.config.history)
+        self._past: deque[FollowerState] = deque(maxlen=self.history + 1)
+
+    def __call__(self, state: FollowerState) -> np.ndarray:
+        if not self._past:
+            # Before the episode began, the first row stands in for earlier rows (as in training).
+            self._past.extend([state] * (self.history + 1))
+        else:
+            self._past.appendleft(state)
+        rows = list(self._past)
+        if self.history:
+            speed = np.stack([s.speed for s in rows], axis=1)
+            gap = np.stack([s.gap for s in rows], axis=1)
+            leader = np.stack([s.leader_speed for s in rows], axis=1)
+        else:
+            speed, gap, leader = state.speed, state.gap, state.leader_speed
+        features = features_from_arrays(np.nan_to_num(speed), gap, leader)
+        return self.model.act(features, self.driver_index, sample=self.sample, rng=self.rng)
+
+
+def choose_drivers(model, *, driver: str | None = None, style: str | None = None, all_drivers: bool = False) -> list[str]:
+    """The driver ids to drive: one driver, a style's drivers, or all."""
+    if sum(x is not None and x is not False for x in (driver, style, all_drivers or None)) != 1:
+        raise DriverstyleError("choose exactly one of --driver ID, --style NAME or --all")
+    if driver is not None:
+        model.driver_index(driver)  # raises with the known ids
+        return [str(driver)]
+    if style is not None:
+        chosen = [d for d in model.driver_ids if model.driver_styles.get(d) == style]
+        if not chosen:
+            known = sorted({s for s in model.driver_styles.values() if s})
+            raise UnknownDriverError(f"the model knows no driver of style {style!r}; its styles: {', '.join(known) or 'none'}")
+        return chosen
+    return list(model.driver_ids)
+
+
+def _with_controlled(spec: EpisodeSpec, idm: IDMParams, n_controlled: int) -> tuple[EpisodeSpec, tuple[str, ...]]:
+    """The ego (with vType ``idm``) and the ``n_controlled - 1`` background vehicles nearest to it."""
+    ego = spec.vehicles[0]
+    vehicles = list(spec.vehicles)
+    vehicles[0] = type(ego)(**{**ego.__dict__, "idm": idm})
+    others = sorted(
+        (v for v in vehicles if v.role == "background"), key=lambda v: abs(v.position - ego.position)
+    )[: max(0, n_controlled - 1)]
+    tracked = ("ego", *(v.vehicle_id for v in others))
+    return EpisodeSpec(spec.seed, spec.duration, spec.step_length, tuple(vehicles)), tracked
+
+
+@dataclass
+class DriveResult:
+    table: pd.DataFrame
+    collisions: int  # controlled vehicles that collided
+
+
+def drive(
+    model,
+    *,
+    driver: str | None = None,
+    style: str | None = None,
+    all_drivers: bool = False,
+    scenario: str = DEFAULT_SCENARIO,
+    episodes: int = 5,
+    duration: float = 20.0,
+    seed: int = 1,
+    controlled: int = 1,
+    sample: bool = False,
+    progress: bool = True,
+) -> DriveResult:
+    """Roll the chosen drivers out in ``scenario``: ``episodes`` each, seeds derived from ``seed``.
+
+    With ``controlled > 1`` each simulation also hands the nearest background vehicles to the
+    policy, the drivers cycling through the chosen ones; every controlled vehicle is an episode.
+    """
+    if episodes < 1 or controlled < 1:
+        raise DriverstyleError(f"episodes and controlled must be ≥ 1, got {episodes} and {controlled}")
+    sc = load_scenario(scenario)
+    duration = sc.check_duration(duration)
+    if abs(model.dt - sc.step_length) > 1e-9:
+        raise DriverstyleError(f"the model was trained at dt = {model.dt} s but scenario {sc.name} steps {sc.step_length} s")
+    drivers = choose_drivers(model, driver=driver, style=style, all_drivers=all_drivers)
+    frames, collisions = [], 0
+    with SumoSim(sc) as sim, tqdm(total=len(drivers) * episodes, desc="drive", unit="episode", disable=None if progress else True) as bar:
+        for d_pos, driver_id in enumerate(drivers):
+            d_index = model.driver_index(driver_id)
+            truth = model.idm_params.get(driver_id)
+            idm = IDMParams.from_columns(truth) if truth else NEUTRAL_IDM
+            for k in range(episodes):
+                ep_seed = episode_seed(seed, d_index, k)
+                spec = sc.sample_episode(np.random.default_rng(ep_seed), ego_idm=idm, duration=duration, seed=ep_seed)
+                spec, tracked = _with_controlled(spec, idm, controlled)
+                # The ego is the chosen driver; further controlled vehicles cycle through the others.
+                ids = [driver_id] + [drivers[(d_pos + j) % len(drivers)] for j in range(1, len(tracked))]
+                index = np.array([model.driver_index(d) for d in ids])
+                controller = PolicyController(model, index, sample=sample, rng=np.random.default_rng([ep_seed, 1]))
+                rows = run_episode(sim, spec, tracked=tracked, controller=controller)
+                who = dict(zip(tracked, ids))
+                rows.insert(0, "episode_id", [f"{who[v]}/ep{k:03d}/{v}" for v in rows["vehicle"]])
+                rows.insert(0, "driver_id", [who[v] for v in rows["vehicle"]])
+                rows["style"] = [model.driver_styles.get(who[v]) or "" for v in rows["vehicle"]]
+                rows["source"] = "sumo"
+                rows["scenario"] = sc.name
+                rows["seed"] = ep_seed
+                collisions += int(rows.groupby("vehicle")["collision"].any().sum())
+                frames.append(rows.drop(columns="vehicle"))
+                bar.update()
+    return DriveResult(pd.concat(frames, ignore_index=True), collisions)

@@ -1,0 +1,438 @@
+"""Style BC networks, the trained model and its file.
+
+Names follow the paper (Algorithm 1). The target policy π(a|s) is shared layers θ_target then
+policy layers ω_target; it sees the state only and doubles as plain BC. The style policy
+π(a|s,c) is shared layers θ_style (a soft copy of θ_target, never trained by gradient) then
+policy layers ω_style fed with the shared features and a style vector c, a row of the N×d table
+C. Both output a Gaussian (mean, log_std) over the acceleration, in normalised units: the
+networks see ``(obs − obs_mean) / obs_std`` and predict ``(accel − act_mean) / act_std``.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import torch
+from torch import nn
+
+from driverstyle.learn.observation import FEATURE_NAMES, episode_codes, features_from_table, n_features
+from driverstyle.types import DriverstyleError, ModelFileError, UnknownDriverError
+
+FORMAT_TAG = "driverstyle-model"
+FORMAT_VERSION = 1
+ALGOS: tuple[str, ...] = ("stylebc", "bc")
+_HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
+
+
+@dataclass(frozen=True, kw_only=True)
+class TrainConfig:
+    """Hyper-parameters of Style BC and BC. Defaults suit tables of a few to a few hundred drivers."""
+
+    style_dim: int = 8  # d, length of a style vector c
+    # Wide shared layers and a narrow policy head: θ is the state representation the paper has
+    # the style policy borrow, and a light ω_style keeps a Style BC step cheap next to a BC step.
+    shared_sizes: tuple[int, ...] = (128, 128)  # widths of the shared layers θ (tanh), at least one
+    policy_sizes: tuple[int, ...] = (32,)  # hidden widths of the policy layers ω, before the (mean, log_std) output
+    k: float = 0.9  # Eq. 5: θ_style ← k·θ_style + (1−k)·θ_target each step; 0 copies, 1 freezes
+    lr: float = 3e-3  # Adam learning rate of θ_target, ω_target and ω_style
+    style_lr: float = 5e-2  # AdaGrad learning rate of the style vectors C (embeddings want a larger step)
+    style_init_std: float = 0.1  # standard deviation of the random initial style vectors
+    epochs: int = 40  # passes over the table
+    warmup_epochs: int = 5  # n_styles only: the first epochs give every episode its own vector, then k-means seeds C
+    batch_size: int = 512  # rows per minibatch
+    history: int = 0  # previous rows of the episode in the observation
+    log_std_min: float = -5.0  # clamp of the policy's log standard deviation, normalised accel units
+    log_std_max: float = 2.0
+    seed: int = 0  # seeds initialisation, shuffling and k-means
+    device: str = "cpu"
+
+    def __post_init__(self) -> None:
+        positive = ("style_dim", "epochs", "batch_size")
+        bad = [f"{name}={getattr(self, name)!r}" for name in positive if not _is_int(getattr(self, name)) or getattr(self, name) < 1]
+        bad += [f"{name}={getattr(self, name)!r}" for name in ("warmup_epochs", "history", "seed") if not _is_int(getattr(self, name)) or getattr(self, name) < 0]
+        if not self.shared_sizes or not all(_is_int(s) and s > 0 for s in (*self.shared_sizes, *self.policy_sizes)):
+            bad.append(f"shared_sizes={self.shared_sizes!r} policy_sizes={self.policy_sizes!r}")
+        if not 0.0 <= self.k <= 1.0:
+            bad.append(f"k={self.k!r} (must be in [0, 1])")
+        if not (self.lr > 0 and self.style_lr > 0 and self.style_init_std >= 0):
+            bad.append(f"lr={self.lr!r} style_lr={self.style_lr!r} style_init_std={self.style_init_std!r}")
+        if not self.log_std_min < self.log_std_max:
+            bad.append(f"log_std range [{self.log_std_min}, {self.log_std_max}]")
+        if self.warmup_epochs >= self.epochs:
+            bad.append(f"warmup_epochs={self.warmup_epochs} (must be below epochs={self.epochs})")
+        if bad:
+            raise DriverstyleError(f"invalid training configuration: {'; '.join(bad)}")
+
+    def to_dict(self) -> dict:
+        """Plain str/int/float/list values, for the model file."""
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, values: dict) -> "TrainConfig":
+        """Inverse of :meth:`to_dict`."""
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
+
+
+def _is_int(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+# --------------------------------------------------------------------------------------------
+# Networks
+# --------------------------------------------------------------------------------------------
+
+
+def mlp(in_size: int, sizes: tuple[int, ...], *, activate_last: bool) -> nn.Sequential:
+    """Linear layers of the given widths with tanh between them (and after the last if asked)."""
+    layers: list[nn.Module] = []
+    for i, size in enumerate(sizes):
+        layers.append(nn.Linear(in_size, size))
+        if activate_last or i < len(sizes) - 1:
+            layers.append(nn.Tanh())
+        in_size = size
+    return nn.Sequential(*layers)
+
+
+class _GaussianPolicy(nn.Module):
+    """Shared layers θ then policy layers ω with a (mean, log_std) output."""
+
+    def __init__(self, *, n_features: int, extra_inputs: int, config: TrainConfig):
+        super().__init__()
+        self.shared = mlp(n_features, config.shared_sizes, activate_last=True)
+        self.policy = mlp(config.shared_sizes[-1] + extra_inputs, (*config.policy_sizes, 2), activate_last=False)
+        self.log_std_range = (config.log_std_min, config.log_std_max)
+
+    def head(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mean, log_std = self.policy(features).unbind(-1)
+        return mean, log_std.clamp(*self.log_std_range)
+
+
+class TargetPolicy(_GaussianPolicy):
+    """π(a|s): θ_target → ω_target. Its input is the state only."""
+
+    def __init__(self, *, n_features: int, config: TrainConfig):
+        super().__init__(n_features=n_features, extra_inputs=0, config=config)
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.head(self.shared(obs))
+
+
+class StylePolicy(_GaussianPolicy):
+    """π(a|s,c): θ_style → ω_style([shared features, c])."""
+
+    def __init__(self, *, n_features: int, config: TrainConfig):
+        super().__init__(n_features=n_features, extra_inputs=config.style_dim, config=config)
+
+    def forward(self, obs: torch.Tensor, c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.styled(self.shared(obs), c)
+
+    def styled(self, features: torch.Tensor, c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """ω_style on shared features already computed."""
+        return self.head(torch.cat([features, c], dim=-1))
+
+
+def gaussian_nll(mean: torch.Tensor, log_std: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Per-sample negative log-likelihood of ``target`` under N(mean, exp(log_std)²), nats."""
+    return 0.5 * ((target - mean) * torch.exp(-log_std)) ** 2 + log_std + _HALF_LOG_2PI
+
+
+class StyleBCNet(nn.Module):
+    """Target policy, style policy, style table C and the normalisation, in one module.
+
+    A ``bc`` net has the target policy only. θ_style starts as a copy of θ_target and has
+    ``requires_grad`` off: it moves only by the soft update of Eq. 5.
+    """
+
+    def __init__(self, *, n_features: int, n_styles: int, config: TrainConfig, with_style: bool):
+        super().__init__()
+        self.target = TargetPolicy(n_features=n_features, config=config)
+        self.style: StylePolicy | None = None
+        self.style_table: nn.Embedding | None = None
+        if with_style:
+            self.style = StylePolicy(n_features=n_features, config=config)
+            self.style.shared.load_state_dict(self.target.shared.state_dict())
+            self.style.shared.requires_grad_(False)
+            self.style_table = nn.Embedding(n_styles, config.style_dim)
+            nn.init.normal_(self.style_table.weight, std=config.style_init_std)
+        self.register_buffer("obs_mean", torch.zeros(n_features))
+        self.register_buffer("obs_std", torch.ones(n_features))
+        self.register_buffer("act_mean", torch.zeros(()))
+        self.register_buffer("act_std", torch.ones(()))
+
+    def normalisation(self) -> dict[str, torch.Tensor]:
+        return {name: getattr(self, name) for name in ("obs_mean", "obs_std", "act_mean", "act_std")}
+
+    def set_normalisation(self, obs: np.ndarray, act: np.ndarray) -> None:
+        """Mean and standard deviation of the training features and accelerations."""
+        for name, values in (("obs", obs), ("act", act)):
+            std = values.std(axis=0)
+            getattr(self, f"{name}_mean").copy_(torch.as_tensor(values.mean(axis=0)))
+            # A constant feature (e.g. has_leader on a table without free road) is left as is.
+            getattr(self, f"{name}_std").copy_(torch.as_tensor(np.where(std > 1e-6, std, 1.0)))
+
+    def normalise_obs(self, obs: torch.Tensor) -> torch.Tensor:
+        return (obs - self.obs_mean) / self.obs_std
+
+    def predict(self, obs: torch.Tensor, rows: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Normalised (mean, log_std) for raw observations; ``rows`` of C, or None for the target policy."""
+        x = self.normalise_obs(obs)
+        if rows is None or self.style is None:
+            return self.target(x)
+        return self.style(x, self.style_table(rows))
+
+
+def style_errors(net: StyleBCNet, obs: torch.Tensor, act: torch.Tensor, codes: torch.Tensor, n_episodes: int, *, metric: str = "nll") -> torch.Tensor:
+    """Mean error of every episode under every style vector, shape (E, N) (Eq. 6's criterion).
+
+    ``obs`` and ``act`` are normalised; ``codes`` gives each row's episode. ``metric`` "nll" is
+    the Gaussian negative log-likelihood (nats per row), "mse" the squared error of the mean.
+    """
+    if metric not in ("nll", "mse"):
+        raise DriverstyleError(f"unknown error metric {metric!r}; choose nll or mse")
+    weight = net.style_table.weight
+    totals = torch.zeros(weight.shape[0], n_episodes, device=weight.device)
+    with torch.no_grad():
+        features = net.style.shared(obs)
+        for row, c in enumerate(weight):  # one pass over the data per style vector
+            mean, log_std = net.style.styled(features, c.expand(len(features), -1))
+            error = gaussian_nll(mean, log_std, act) if metric == "nll" else (mean - act) ** 2
+            totals[row].index_add_(0, codes, error)
+    counts = torch.bincount(codes, minlength=n_episodes).clamp(min=1)
+    return (totals / counts).T
+
+
+# --------------------------------------------------------------------------------------------
+# The trained model
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class StyleBCModel:
+    """A trained Style BC or BC policy and what it knows about the drivers it learned from.
+
+    ``driver_rows[i]`` is the row of C that drives ``driver_ids[i]``: the driver's own vector
+    when driver ids were known, the vector most of its episodes chose (Eq. 6) with ``n_styles``.
+    """
+
+    algo: str  # "stylebc" or "bc"
+    config: TrainConfig
+    net: StyleBCNet
+    driver_ids: list[str]
+    driver_rows: np.ndarray  # int, one per driver id
+    driver_styles: dict[str, str | None]  # majority of the table's ``style`` column per driver
+    dt: float  # s, the table's time step
+    idm_params: dict[str, dict[str, float]]  # driver id → its ``idm_*`` columns, when the table had them
+    episode_rows: dict[tuple[str, str], int] = field(default_factory=dict)  # n_styles only: (driver_id, episode_id) → row of C
+
+    @property
+    def n_features(self) -> int:
+        return int(self.net.obs_mean.numel())
+
+    @property
+    def n_styles(self) -> int:
+        """N, the rows of the style table (0 for bc)."""
+        return 0 if self.net.style_table is None else int(self.net.style_table.num_embeddings)
+
+    @property
+    def style_vectors(self) -> np.ndarray:
+        """The style table C, float32 N×d (0×d for bc)."""
+        if self.net.style_table is None:
+            return np.zeros((0, self.config.style_dim), dtype=np.float32)
+        return self.net.style_table.weight.detach().cpu().numpy().copy()
+
+    def driver_index(self, driver_id: str) -> int:
+        """Position of ``driver_id`` in :attr:`driver_ids`."""
+        try:
+            return self.driver_ids.index(str(driver_id))
+        except ValueError:
+            shown = ", ".join(self.driver_ids[:20]) + (", …" if len(self.driver_ids) > 20 else "")
+            raise UnknownDriverError(f"unknown driver {driver_id!r}; the model knows {len(self.driver_ids)}: {shown}") from None
+
+    def act(self, features: np.ndarray, driver_index: np.ndarray | int | None = None, sample: bool = False, rng: np.random.Generator | None = None) -> np.ndarray:
+        """Accelerations (m/s², float64, one per row of ``features``) in one forward pass.
+
+        ``driver_index`` (per row, or one for all) picks each vehicle's driver; None, or a bc
+        model, uses the style-free target policy. The mean action unless ``sample``, which draws
+        from the policy's Gaussian with ``rng``.
+        """
+        obs = np.asarray(features, dtype=np.float32)
+        obs = obs[None, :] if obs.ndim == 1 else obs  # one vehicle
+        if obs.ndim != 2 or obs.shape[1] != self.n_features:
+            raise DriverstyleError(f"features must have {self.n_features} columns ({', '.join(FEATURE_NAMES)} × {self.config.history + 1} rows); got shape {np.shape(features)}")
+        obs = torch.from_numpy(obs)
+        rows = self._rows(driver_index, len(obs))
+        device = self.net.obs_mean.device
+        with torch.no_grad():
+            mean, log_std = self.net.predict(obs.to(device), None if rows is None else rows.to(device))
+            if sample:
+                rng = rng if rng is not None else np.random.default_rng()
+                noise = torch.as_tensor(rng.standard_normal(len(obs)), dtype=mean.dtype, device=device)
+                mean = mean + noise * log_std.exp()
+            accel = mean * self.net.act_std + self.net.act_mean
+        return accel.cpu().numpy().astype(np.float64)
+
+    def _rows(self, driver_index, n: int) -> torch.Tensor | None:
+        if driver_index is None or self.algo == "bc":
+            return None
+        index = np.broadcast_to(np.asarray(driver_index, dtype=np.int64), (n,))
+        outside = index[(index < 0) | (index >= len(self.driver_ids))]
+        if len(outside):
+            raise UnknownDriverError(f"driver index {int(outside[0])} is outside 0..{len(self.driver_ids) - 1} (the model knows {len(self.driver_ids)} drivers)")
+        return torch.as_tensor(self.driver_rows[index])
+
+    def act_rows(self, table: pd.DataFrame, driver_id: str | None) -> np.ndarray:
+        """Open-loop accelerations (m/s²) on a table's rows, as driver ``driver_id`` (ignored by bc)."""
+        index = None if self.algo == "bc" or driver_id is None else self.driver_index(driver_id)
+        return self.act(features_from_table(table, history=self.config.history), index)
+
+    def episode_errors(self, table: pd.DataFrame, *, metric: str = "nll") -> pd.DataFrame:
+        """Mean error of every episode of ``table`` under every style vector (Eq. 6's criterion).
+
+        Index: (driver_id, episode_id); columns: rows 0..N-1 of C. "nll": Gaussian negative
+        log-likelihood of the recorded accel, nats per row; "mse": squared error of the mean
+        action, (m/s²)². Lower is better.
+        """
+        if self.net.style is None:
+            raise DriverstyleError("a bc model has no style vectors to compare episodes with; train with --algo stylebc")
+        codes, keys = episode_codes(table)
+        obs = self.net.normalise_obs(torch.as_tensor(features_from_table(table, history=self.config.history)))
+        act = (torch.as_tensor(table["accel"].to_numpy(dtype=np.float32)) - self.net.act_mean) / self.net.act_std
+        errors = style_errors(self.net, obs, act, torch.as_tensor(codes), len(keys), metric=metric)
+        # Back to physical units: log-density gains log(act_std), squared error scales by act_std².
+        errors = errors + torch.log(self.net.act_std) if metric == "nll" else errors * self.net.act_std**2
+        return pd.DataFrame(errors.numpy(), index=pd.MultiIndex.from_frame(keys), columns=range(self.n_styles))
+
+    def select_styles(self, table: pd.DataFrame) -> pd.Series:
+        """Eq. 6: the row of C with the highest likelihood for each episode of ``table``."""
+        errors = self.episode_errors(table)
+        return pd.Series(errors.to_numpy().argmin(axis=1), index=errors.index, name="style_row")
+
+
+# --------------------------------------------------------------------------------------------
+# The model file
+# --------------------------------------------------------------------------------------------
+
+
+def save(model: StyleBCModel, path: str | os.PathLike) -> None:
+    """Write ``model`` to ``path`` atomically: one torch file of plain tensors, str, int, float, list and dict."""
+    net = model.net
+    cpu = lambda state: {k: v.detach().cpu().clone() for k, v in state.items()}  # noqa: E731
+    payload = {
+        "format": FORMAT_TAG,
+        "version": FORMAT_VERSION,
+        "algo": model.algo,
+        "config": model.config.to_dict(),
+        "n_features": model.n_features,
+        "feature_names": list(FEATURE_NAMES),
+        "weights": {"target": cpu(net.target.state_dict()), "style": {} if net.style is None else cpu(net.style.state_dict())},
+        "style_table": torch.from_numpy(model.style_vectors),
+        "normalisation": cpu(net.normalisation()),
+        "driver_ids": list(model.driver_ids),
+        "driver_rows": [int(r) for r in model.driver_rows],
+        "driver_styles": dict(model.driver_styles),
+        "episode_rows": [[d, e, int(r)] for (d, e), r in model.episode_rows.items()],
+        "dt": float(model.dt),
+        "idm_params": {d: {k: float(v) for k, v in p.items()} for d, p in model.idm_params.items()},
+    }
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(payload, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+class _Damaged(Exception):
+    """A model file with the driverstyle tag whose content does not fit together."""
+
+
+def load(path: str | os.PathLike) -> StyleBCModel:
+    """Read a model written by :func:`save`; anything else raises :class:`ModelFileError`."""
+    path = Path(path)
+    if not path.is_file():
+        raise ModelFileError(f"{path}: no such model file; write one with `driverstyle train TABLE --out {path.name}`")
+    try:
+        payload = torch.load(path, weights_only=True, map_location="cpu")
+    except Exception as exc:  # torch raises many kinds for foreign bytes, pickles and zips
+        raise ModelFileError(f"{path}: not a driverstyle model ({_one_line(exc)}); give a file written by `driverstyle train`") from None
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT_TAG:
+        raise ModelFileError(f"{path}: not a driverstyle model (no {FORMAT_TAG!r} tag); give a file written by `driverstyle train`")
+    if payload.get("version") != FORMAT_VERSION:
+        raise ModelFileError(
+            f"{path}: driverstyle model format version {payload.get('version')!r}, but this driverstyle reads version {FORMAT_VERSION}; retrain it with `driverstyle train`"
+        )
+    try:
+        return _model_from_payload(payload)
+    except (_Damaged, DriverstyleError, KeyError, TypeError, ValueError, RuntimeError, AttributeError) as exc:
+        reason = f"missing {exc}" if isinstance(exc, KeyError) else _one_line(exc)
+        raise ModelFileError(f"{path}: damaged driverstyle model ({reason}); retrain it with `driverstyle train`") from None
+
+
+def _model_from_payload(payload: dict) -> StyleBCModel:
+    algo = _typed(payload, "algo", str)
+    if algo not in ALGOS:
+        raise _Damaged(f"unknown algo {algo!r}")
+    config_values = _typed(payload, "config", dict)
+    config = TrainConfig.from_dict({f.name: config_values[f.name] for f in fields(TrainConfig)})
+    n_in = _typed(payload, "n_features", int)
+    if n_in != n_features(config.history):
+        raise _Damaged(f"n_features={n_in} does not match history={config.history}")
+    style_table = _typed(payload, "style_table", torch.Tensor)
+    driver_ids = _typed(payload, "driver_ids", list)
+    driver_rows = np.asarray(_typed(payload, "driver_rows", list), dtype=np.int64)
+    n_styles = style_table.shape[0] if style_table.ndim == 2 else -1
+    if algo == "stylebc" and (style_table.shape != (n_styles, config.style_dim) or n_styles < 1):
+        raise _Damaged(f"style table of shape {tuple(style_table.shape)}")
+    if len(driver_rows) != len(driver_ids) or not all(isinstance(d, str) for d in driver_ids) or (algo == "stylebc" and len(driver_rows) and not 0 <= driver_rows.min() <= driver_rows.max() < n_styles):
+        raise _Damaged("driver ids and style rows do not match")
+    dt = _typed(payload, "dt", float)
+    if not math.isfinite(dt) or dt <= 0:
+        raise _Damaged(f"dt={dt}")
+
+    net = StyleBCNet(n_features=n_in, n_styles=max(n_styles, 0), config=config, with_style=algo == "stylebc")
+    weights = _typed(payload, "weights", dict)
+    net.target.load_state_dict(weights["target"])
+    if net.style is not None:
+        net.style.load_state_dict(weights["style"])
+        net.style_table.weight.data.copy_(style_table)
+    normalisation = _typed(payload, "normalisation", dict)
+    for name, buffer in net.normalisation().items():
+        value = normalisation[name]
+        if not isinstance(value, torch.Tensor) or value.shape != buffer.shape:
+            raise _Damaged(f"normalisation {name}")
+        buffer.copy_(value)
+    episode_rows = {(str(d), str(e)): int(r) for d, e, r in _typed(payload, "episode_rows", list)}
+    return StyleBCModel(
+        algo=algo,
+        config=config,
+        net=net,
+        driver_ids=list(driver_ids),
+        driver_rows=driver_rows,
+        driver_styles=dict(_typed(payload, "driver_styles", dict)),
+        dt=dt,
+        idm_params=dict(_typed(payload, "idm_params", dict)),
+        episode_rows=episode_rows,
+    )
+
+
+def _typed(payload: dict, key: str, kind: type):
+    value = payload[key]
+    if not isinstance(value, kind) or isinstance(value, bool) and kind is not bool:
+        raise _Damaged(f"{key} is {type(value).__name__}, not {kind.__name__}")
+    return value
+
+
+def _one_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    return text if len(text) <= 160 else text[:157] + "..."

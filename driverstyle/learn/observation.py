@@ -1,0 +1,98 @@
+"""The policy's observation: a pure function of trajectory-table rows.
+
+One row gives ``[speed, min(gap, 200), leader_speed − speed, has_leader]`` (m/s, m, m/s, 0/1).
+With ``history = H`` the features of the H previous rows of the same episode follow, newest
+first, the episode's first row standing in for rows before the episode began. Tables and
+simulator controllers share :func:`features_from_arrays`, so the policy sees the same numbers
+whichever simulator or dataset produced the rows.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+from driverstyle.types import GAP_RANGE, TableError
+
+#: Per-row feature names, in order; a history repeats them for each earlier row.
+FEATURE_NAMES: tuple[str, ...] = ("speed", "gap", "relative_speed", "has_leader")
+_ROW_COLUMNS = ("speed", "gap", "leader_speed")
+
+
+def n_features(history: int = 0) -> int:
+    """Length of one observation with ``history`` previous rows."""
+    return len(FEATURE_NAMES) * (history + 1)
+
+
+def features_from_arrays(speed, gap, leader_speed) -> np.ndarray:
+    """Observations of many vehicles at once, float32 of shape ``(n, n_features(H))``.
+
+    Each argument is shape ``(n,)`` (no history) or ``(n, H + 1)`` where column ``j`` is ``j``
+    steps back: speed m/s, gap m bumper to bumper, leader_speed m/s. A NaN gap or leader speed,
+    or a gap beyond :data:`GAP_RANGE`, means no leader: the gap reads 200 m and the relative speed 0.
+    """
+    speed = np.asarray(speed, dtype=np.float64)
+    gap = np.asarray(gap, dtype=np.float64)
+    leader_speed = np.asarray(leader_speed, dtype=np.float64)
+    if not speed.shape == gap.shape == leader_speed.shape or speed.ndim not in (1, 2):
+        raise TableError(
+            f"speed, gap and leader_speed must share a shape (n,) or (n, history+1); got {speed.shape}, {gap.shape}, {leader_speed.shape}"
+        )
+    with np.errstate(invalid="ignore"):  # NaN comparisons are the "no leader" case
+        has_leader = np.isfinite(leader_speed) & (gap <= GAP_RANGE)
+    per_row = np.stack(
+        [
+            speed,
+            np.where(has_leader, gap, GAP_RANGE),
+            np.where(has_leader, leader_speed - speed, 0.0),
+            has_leader.astype(np.float64),
+        ],
+        axis=-1,
+    )
+    return per_row.reshape(len(speed), -1).astype(np.float32)
+
+
+def episode_codes(table: pd.DataFrame) -> tuple[np.ndarray, pd.DataFrame]:
+    """Episode of every row and the episodes' keys.
+
+    An episode is a ``(driver_id, episode_id)`` pair, so two drivers may reuse an episode id.
+    Returns ``codes`` (int64 per row, 0..E-1 in order of first appearance) and a DataFrame of E
+    rows with columns ``driver_id``, ``episode_id``.
+    """
+    _require_columns(table, ("driver_id", "episode_id"))
+    keys = pd.MultiIndex.from_arrays([table["driver_id"].astype(str), table["episode_id"].astype(str)], names=["driver_id", "episode_id"])
+    codes, uniques = pd.factorize(keys)
+    return codes.astype(np.int64), pd.DataFrame({"driver_id": uniques.get_level_values(0), "episode_id": uniques.get_level_values(1)})
+
+
+def history_index(table: pd.DataFrame, history: int) -> np.ndarray:
+    """Row positions ``(n, history + 1)``: column ``j`` is the row ``j`` steps back in the same
+    episode (by ``t``), clamped to the episode's first row."""
+    codes, _ = episode_codes(table)
+    _require_columns(table, ("t",))
+    n = len(table)
+    order = np.lexsort((table["t"].to_numpy(dtype=np.float64), codes))  # episodes contiguous, t ascending
+    sorted_codes = codes[order]
+    steps = np.arange(n)
+    is_first = np.r_[True, sorted_codes[1:] != sorted_codes[:-1]] if n else np.zeros(0, dtype=bool)
+    first = np.maximum.accumulate(np.where(is_first, steps, 0))
+    back = steps[:, None] - np.minimum(np.arange(history + 1)[None, :], (steps - first)[:, None])
+    index = np.empty((n, history + 1), dtype=np.int64)
+    index[order] = order[back]
+    return index
+
+
+def features_from_table(table: pd.DataFrame, *, history: int = 0) -> np.ndarray:
+    """Observations of every row of a trajectory table, in the table's row order."""
+    _require_columns(table, _ROW_COLUMNS)
+    columns = [table[c].to_numpy(dtype=np.float64) for c in _ROW_COLUMNS]
+    if history:
+        index = history_index(table, history)
+        columns = [c[index] for c in columns]
+    return features_from_arrays(*columns)
+
+
+def _require_columns(table: pd.DataFrame, columns) -> None:
+    missing = [c for c in columns if c not in table.columns]
+    if missing:
+        raise TableError(f"the table lacks column(s) {', '.join(missing)} needed for the policy's observation")

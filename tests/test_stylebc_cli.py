@@ -1,0 +1,67 @@
+"""train → drive → evaluate through the command line, at tiny sizes, and their bad inputs."""
+
+import json
+
+import pandas as pd
+import pytest
+
+from driverstyle.cli import main
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("stylebc")
+    demos = folder / "demos.parquet"
+    assert main(["generate", "--drivers-per-style", "1", "--episodes", "2", "--duration", "4", "--out", str(demos), "--quiet"]) == 0
+    model = folder / "model.pt"
+    assert main(["train", str(demos), "--out", str(model), "--epochs", "3", "--quiet"]) == 0
+    return folder, demos, model
+
+
+def test_drive_all_drivers_writes_rollouts_with_their_labels(trained, capsys):
+    folder, _, model = trained
+    out = folder / "rollouts.parquet"
+    assert main(["drive", str(model), "--all", "--episodes", "1", "--duration", "3", "--out", str(out), "--quiet"]) == 0
+    rollouts = pd.read_parquet(out)
+    assert sorted(rollouts["driver_id"].unique()) == ["aggressive_00", "conservative_00", "keep_speed_00"]
+    assert set(rollouts["style"]) == {"aggressive", "conservative", "keep_speed"}
+    assert (rollouts["source"] == "sumo").all()
+    v, a = rollouts["speed"].to_numpy(), rollouts["accel"].to_numpy()
+    same = rollouts["episode_id"].to_numpy()[1:] == rollouts["episode_id"].to_numpy()[:-1]
+    assert abs((v[1:] - (v[:-1] + a[:-1] * 0.1).clip(0))[same]).max() < 1e-6
+
+
+def test_drive_controls_several_vehicles_of_one_simulation(trained):
+    folder, _, model = trained
+    out = folder / "many.parquet"
+    assert main(["drive", str(model), "--driver", "aggressive_00", "--episodes", "1", "--duration", "2",
+                 "--controlled", "5", "--out", str(out), "--quiet"]) == 0
+    assert pd.read_parquet(out)["episode_id"].nunique() == 5
+
+
+def test_evaluate_json(trained, capsys):
+    _, demos, model = trained
+    capsys.readouterr()
+    assert main(["evaluate", str(model), str(demos), "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert [r["driver_id"] for r in rows] == ["aggressive_00", "conservative_00", "keep_speed_00"]
+    assert all(r["accel_rmse"] >= 0 and r["episodes"] == 2 for r in rows)
+
+
+def test_bad_inputs_exit_2_with_one_line(trained, capsys, tmp_path):
+    folder, demos, model = trained
+    capsys.readouterr()
+    assert main(["drive", str(model), "--driver", "nobody", "--out", str(tmp_path / "r.parquet")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "'nobody'" in err and "aggressive_00" in err
+    foreign = tmp_path / "foreign.pt"
+    foreign.write_bytes(b"\x80\x04 not a model")
+    assert main(["evaluate", str(foreign), str(demos)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and str(foreign) in err
+    bad = tmp_path / "bad.parquet"
+    pd.read_parquet(demos).drop(columns="leader_speed").to_parquet(bad)
+    assert main(["train", str(bad), "--out", str(tmp_path / "m.pt")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "leader_speed" in err and len(err.splitlines()) == 1
+    assert list(tmp_path.glob("*.pt")) == [foreign] and not (tmp_path / "r.parquet").exists()
