@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
+import torch
 from tqdm.auto import tqdm
 
 from driverstyle.generate import episode_seed
@@ -55,7 +56,14 @@ class PolicyController:
         else:
             speed, gap, leader = state.speed, state.gap, state.leader_speed
         features = features_from_arrays(np.nan_to_num(speed), gap, leader)
-        return self.model.act(features, self.driver_index, sample=self.sample, rng=self.rng)
+        # A forward pass over a few dozen rows is far faster on one thread: several threads
+        # spin-wait for each other every step, and much worse when the cores are busy.
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            return self.model.act(features, self.driver_index, sample=self.sample, rng=self.rng)
+        finally:
+            torch.set_num_threads(threads)
 
 
 def choose_drivers(model, *, driver: str | None = None, style: str | None = None, all_drivers: bool = False) -> list[str]:
@@ -92,6 +100,39 @@ class DriveResult:
     collisions: int  # controlled vehicles that collided
 
 
+def _label(rows: pd.DataFrame, who: dict[str, str], model, k: int, scenario: str, seed: int) -> pd.DataFrame:
+    rows.insert(0, "episode_id", [f"{who[v]}/ep{k:03d}/{v}" for v in rows["vehicle"]])
+    rows.insert(0, "driver_id", [who[v] for v in rows["vehicle"]])
+    rows["style"] = [model.driver_styles.get(who[v]) or "" for v in rows["vehicle"]]
+    rows["source"] = "sumo"
+    rows["scenario"] = scenario
+    rows["seed"] = seed
+    return rows
+
+
+def _episodes(model, drivers: list[str], sc, *, episodes: int, duration: float, seed: int):
+    """(driver id, episode number, seed, ego IDM, spec) of every rollout; the seeds depend on the
+    driver's place in the model, so a driver meets the same traffic whoever else is driven."""
+    for driver_id in drivers:
+        d_index = model.driver_index(driver_id)
+        truth = model.idm_params.get(driver_id)
+        idm = IDMParams.from_columns(truth) if truth else NEUTRAL_IDM
+        for k in range(episodes):
+            ep_seed = episode_seed(seed, d_index, k)
+            spec = sc.sample_episode(np.random.default_rng(ep_seed), ego_idm=idm, duration=duration, seed=ep_seed)
+            yield driver_id, k, ep_seed, idm, spec
+
+
+def _checked(model, scenario: str, duration: float, episodes: int, controlled: int):
+    if episodes < 1 or controlled < 1:
+        raise DriverstyleError(f"episodes and controlled must be ≥ 1, got {episodes} and {controlled}")
+    sc = load_scenario(scenario)
+    duration = sc.check_duration(duration)
+    if abs(model.dt - sc.step_length) > 1e-9:
+        raise DriverstyleError(f"the model was trained at dt = {model.dt} s but scenario {sc.name} steps {sc.step_length} s")
+    return sc, duration
+
+
 def drive(
     model,
     *,
@@ -111,36 +152,37 @@ def drive(
     With ``controlled > 1`` each simulation also hands the nearest background vehicles to the
     policy, the drivers cycling through the chosen ones; every controlled vehicle is an episode.
     """
-    if episodes < 1 or controlled < 1:
-        raise DriverstyleError(f"episodes and controlled must be ≥ 1, got {episodes} and {controlled}")
-    sc = load_scenario(scenario)
-    duration = sc.check_duration(duration)
-    if abs(model.dt - sc.step_length) > 1e-9:
-        raise DriverstyleError(f"the model was trained at dt = {model.dt} s but scenario {sc.name} steps {sc.step_length} s")
+    sc, duration = _checked(model, scenario, duration, episodes, controlled)
     drivers = choose_drivers(model, driver=driver, style=style, all_drivers=all_drivers)
     frames, collisions = [], 0
     with SumoSim(sc) as sim, tqdm(total=len(drivers) * episodes, desc="drive", unit="episode", disable=None if progress else True) as bar:
-        for d_pos, driver_id in enumerate(drivers):
-            d_index = model.driver_index(driver_id)
-            truth = model.idm_params.get(driver_id)
-            idm = IDMParams.from_columns(truth) if truth else NEUTRAL_IDM
-            for k in range(episodes):
-                ep_seed = episode_seed(seed, d_index, k)
-                spec = sc.sample_episode(np.random.default_rng(ep_seed), ego_idm=idm, duration=duration, seed=ep_seed)
-                spec, tracked = _with_controlled(spec, idm, controlled)
-                # The ego is the chosen driver; further controlled vehicles cycle through the others.
-                ids = [driver_id] + [drivers[(d_pos + j) % len(drivers)] for j in range(1, len(tracked))]
-                index = np.array([model.driver_index(d) for d in ids])
-                controller = PolicyController(model, index, sample=sample, rng=np.random.default_rng([ep_seed, 1]))
-                rows = run_episode(sim, spec, tracked=tracked, controller=controller)
-                who = dict(zip(tracked, ids))
-                rows.insert(0, "episode_id", [f"{who[v]}/ep{k:03d}/{v}" for v in rows["vehicle"]])
-                rows.insert(0, "driver_id", [who[v] for v in rows["vehicle"]])
-                rows["style"] = [model.driver_styles.get(who[v]) or "" for v in rows["vehicle"]]
-                rows["source"] = "sumo"
-                rows["scenario"] = sc.name
-                rows["seed"] = ep_seed
-                collisions += int(rows.groupby("vehicle")["collision"].any().sum())
-                frames.append(rows.drop(columns="vehicle"))
-                bar.update()
+        for driver_id, k, ep_seed, idm, spec in _episodes(model, drivers, sc, episodes=episodes, duration=duration, seed=seed):
+            spec, tracked = _with_controlled(spec, idm, controlled)
+            # The ego is the chosen driver; further controlled vehicles cycle through the others.
+            d_pos = drivers.index(driver_id)
+            ids = [drivers[(d_pos + j) % len(drivers)] for j in range(len(tracked))]
+            index = np.array([model.driver_index(d) for d in ids])
+            controller = PolicyController(model, index, sample=sample, rng=np.random.default_rng([ep_seed, 1]))
+            rows = run_episode(sim, spec, tracked=tracked, controller=controller)
+            collisions += int(rows.groupby("vehicle")["collision"].any().sum())
+            frames.append(_label(rows, dict(zip(tracked, ids)), model, k, sc.name, ep_seed).drop(columns="vehicle"))
+            bar.update()
+    return DriveResult(pd.concat(frames, ignore_index=True), collisions)
+
+
+def drive_experts(
+    model, drivers: list[str], *, scenario: str = DEFAULT_SCENARIO, episodes: int = 5, duration: float = 20.0, seed: int = 1
+) -> DriveResult:
+    """The same episodes as :func:`drive`, the ego driven by SUMO's IDM with each driver's true
+    parameters (those the model kept from its ``generate`` table): the reference a clone meets."""
+    sc, duration = _checked(model, scenario, duration, episodes, 1)
+    missing = [d for d in drivers if d not in model.idm_params]
+    if missing:
+        raise DriverstyleError(f"the model does not know the true IDM parameters of {', '.join(missing[:5])}")
+    frames, collisions = [], 0
+    with SumoSim(sc) as sim:
+        for driver_id, k, ep_seed, _, spec in _episodes(model, drivers, sc, episodes=episodes, duration=duration, seed=seed):
+            rows = run_episode(sim, spec)
+            collisions += int(rows["collision"].any())
+            frames.append(_label(rows, {"ego": driver_id}, model, k, sc.name, ep_seed).drop(columns="vehicle"))
     return DriveResult(pd.concat(frames, ignore_index=True), collisions)
