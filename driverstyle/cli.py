@@ -108,31 +108,34 @@ def _cmd_evaluate(args) -> int:
     from driverstyle.learn.model import load
     from driverstyle.learn.train import accel_rmse_per_driver
     from driverstyle.metrics import episode_stats
+    from driverstyle.replay import leader_replay, replay_metrics, replay_segments
     from driverstyle.table import read_table
 
     model = load(args.model)
     table = read_table(args.table)
     rmse = accel_rmse_per_driver(model, table)
     eps = episode_stats(table)
-    rows = [
-        {
+    replay = replay_metrics(leader_replay(table, model=model, progress=not args.json)) if replay_segments(table) else None
+    rows = []
+    for d, value in rmse.items():
+        closed = replay.loc[d] if replay is not None and d in replay.index else None
+        rows.append({
             "driver_id": d,
             "episodes": int((eps["driver_id"] == d).sum()),
             "accel_rmse": value,
-            # Leader replay (spacing and speed errors in SUMO) arrives with the real-drivers work.
-            "spacing_rmse": None,
-            "spacing_nrmse": None,
-            "speed_rmse": None,
-            "collisions": int(eps.loc[eps["driver_id"] == d, "collision"].sum()),
-        }
-        for d, value in rmse.items()
-    ]
+            "spacing_rmse": None if closed is None else float(closed["spacing_rmse"]),
+            "spacing_nrmse": None if closed is None else float(closed["spacing_nrmse"]),
+            "speed_rmse": None if closed is None else float(closed["speed_rmse"]),
+            "collisions": None if closed is None else int(closed["collisions"]),
+        })
     if args.json:
         print(json.dumps(rows, indent=2))
     else:
-        print(f"{'driver':<20} {'episodes':>8} {'accel RMSE m/s²':>16}")
+        fmt = lambda v, spec: "—" if v is None else format(v, spec)  # noqa: E731
+        print(f"{'driver':<20} {'episodes':>8} {'accel RMSE':>11} {'spacing RMSE':>13} {'NRMSE':>7} {'speed RMSE':>11} {'collisions':>10}")
         for r in rows:
-            print(f"{r['driver_id']:<20} {r['episodes']:>8} {r['accel_rmse']:>16.3f}")
+            print(f"{r['driver_id']:<20} {r['episodes']:>8} {fmt(r['accel_rmse'], '.3f'):>11} {fmt(r['spacing_rmse'], '.2f'):>13} "
+                  f"{fmt(r['spacing_nrmse'], '.3f'):>7} {fmt(r['speed_rmse'], '.2f'):>11} {fmt(r['collisions'], 'd'):>10}")
     return 0
 
 
@@ -207,7 +210,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_drive)
 
-    p = sub.add_parser("evaluate", help="errors of a model per driver on a table (open-loop accel RMSE)")
+    p = sub.add_parser("evaluate", help="errors of a model per driver: open-loop accel RMSE, leader replay in SUMO")
     p.add_argument("model", help="model file from train")
     p.add_argument("table", help="trajectory table (.parquet or .csv)")
     p.add_argument("--json", action="store_true", help="print a JSON list, one object per driver")

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from importlib import resources
 from pathlib import Path
 
@@ -53,12 +53,25 @@ class VehicleSpec:
 
 @dataclass(frozen=True)
 class EpisodeSpec:
-    """One episode: its seed, duration and the vehicles at t = 0 (ego first)."""
+    """One episode: its seed, duration and the vehicles at t = 0 (ego first).
+
+    ``leader_speeds`` (m/s at t = 0, dt, 2·dt, ...) scripts the vehicle ``leader``: leader replay.
+    """
 
     seed: int
     duration: float  # s
     step_length: float  # s
     vehicles: tuple[VehicleSpec, ...]
+    leader_speeds: tuple[float, ...] | None = None
+
+    def __post_init__(self) -> None:
+        if self.leader_speeds is not None:
+            steps = int(round(self.duration / self.step_length))
+            if len(self.leader_speeds) < steps + 1 or min(self.leader_speeds) < 0:
+                raise ScenarioError(
+                    f"leader replay needs {steps + 1} non-negative leader speeds for {self.duration} s, "
+                    f"got {len(self.leader_speeds)}"
+                )
 
     @property
     def ego(self) -> VehicleSpec:
@@ -161,6 +174,25 @@ class Scenario:
         if abs(steps - round(steps)) > 1e-6:
             raise ScenarioError(f"duration {duration} s is not a multiple of the step {self.step_length} s")
         return float(duration)
+
+    def replay_episode(
+        self, *, follower_idm: IDMParams, speed: float, gap: float, leader_speeds, seed: int = 0
+    ) -> EpisodeSpec:
+        """A leader-replay episode: the follower (ego) at ``speed`` m/s, ``gap`` m behind a leader
+        that replays ``leader_speeds`` (m/s, one per step from t = 0); no other traffic."""
+        leader_speeds = tuple(float(v) for v in leader_speeds)
+        ego_t, lead_t, where = self.raw["ego"], self.raw["leader"], str(self.folder / "scenario.toml")
+        ego_pos = _number(ego_t, "position", where, positive=True)
+        lead_len = _number(lead_t, "length", where, positive=True)
+        lane = int(_number(ego_t, "lane", where))
+        # The scripted leader's own IDM never acts; its v0 only has to admit its speeds.
+        lead_idm = replace(follower_idm, desired_speed=min(69.0, max(max(leader_speeds), 1.0) + 1.0))
+        vehicles = (
+            VehicleSpec("ego", "ego", lane, ego_pos, float(speed), _number(ego_t, "length", where, positive=True), follower_idm, False),
+            VehicleSpec("leader", "leader", lane, ego_pos + float(gap) + lead_len, leader_speeds[0], lead_len, lead_idm, False),
+        )
+        duration = (len(leader_speeds) - 1) * self.step_length
+        return EpisodeSpec(seed=seed, duration=round(duration, 9), step_length=self.step_length, vehicles=vehicles, leader_speeds=leader_speeds)
 
     def sample_episode(
         self, rng: np.random.Generator, *, ego_idm: IDMParams, duration: float | None = None, seed: int = 0

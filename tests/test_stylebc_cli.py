@@ -46,6 +46,8 @@ def test_evaluate_json(trained, capsys):
     rows = json.loads(capsys.readouterr().out)
     assert [r["driver_id"] for r in rows] == ["aggressive_00", "conservative_00", "keep_speed_00"]
     assert all(r["accel_rmse"] >= 0 and r["episodes"] == 2 for r in rows)
+    # Closed loop: each driver's demonstrations replayed in SUMO behind their recorded leaders.
+    assert all(r["spacing_rmse"] >= 0 and 0 <= r["spacing_nrmse"] and r["collisions"] >= 0 for r in rows)
 
 
 def test_bad_inputs_exit_2_with_one_line(trained, capsys, tmp_path):

@@ -183,6 +183,11 @@ class SumoSim(Simulator):
         self.lane_changes = 0
         self.lane_change_log = []
         self._pending: list[tuple[float, int, int, int]] = []
+        self._leader_speeds = spec.leader_speeds
+        self._step_index = 0
+        if spec.leader_speeds is not None:
+            # Leader replay: the record drives the leader; nothing in SUMO may override it.
+            libsumo.vehicle.setSpeedMode("leader", SPEED_MODE_RAW)
         self._start_pos = np.array([v.position for v in spec.vehicles])[self._tracked_idx]
         self._present = np.ones(n, dtype=bool)
         self._read_state()
@@ -288,6 +293,10 @@ class SumoSim(Simulator):
             for vid, v, ok in zip(self._tracked, target, self._present[self._tracked_idx]):
                 if ok:
                     libsumo.vehicle.setSpeed(vid, float(v))
+        if self._leader_speeds is not None:
+            k = min(self._step_index + 1, len(self._leader_speeds) - 1)
+            libsumo.vehicle.setSpeed("leader", self._leader_speeds[k])
+        self._step_index += 1
         self._lane_change_step(t)
         libsumo.simulationStep()
         colliding = set(libsumo.simulation.getCollidingVehiclesIDList())
