@@ -12,7 +12,7 @@ from driverstyle.cli import main
 def trained(tmp_path_factory):
     folder = tmp_path_factory.mktemp("stylebc")
     demos = folder / "demos.parquet"
-    assert main(["generate", "--drivers-per-style", "1", "--episodes", "2", "--duration", "4", "--out", str(demos), "--quiet"]) == 0
+    assert main(["generate", "--drivers-per-style", "1", "--episodes", "2", "--duration", "6", "--out", str(demos), "--quiet"]) == 0
     model = folder / "model.pt"
     assert main(["train", str(demos), "--out", str(model), "--epochs", "3", "--quiet"]) == 0
     return folder, demos, model
