@@ -139,6 +139,23 @@ def _cmd_evaluate(args) -> int:
     return 0
 
 
+def _cmd_calibrate(args) -> int:
+    from driverstyle.calibrate import calibrate, write_profiles
+    from driverstyle.table import read_table
+    from driverstyle.types import DriverstyleError
+
+    out = Path(args.out)
+    if out.suffix.lower() != ".xml" or not out.parent.is_dir():
+        raise DriverstyleError(f"{out}: --out must be a .xml file in an existing folder")
+    profiles = calibrate(read_table(args.table), pooled=args.pooled, fit_delta=args.fit_delta, workers=args.workers,
+                         seed=args.seed, progress=not args.quiet)
+    xml, js = write_profiles(profiles, out)
+    rmse = sorted(p.spacing_rmse for p in profiles)
+    print(f"wrote {xml} and {js}: {len(profiles)} drivers; leader-replay spacing RMSE in SUMO: "
+          f"median {rmse[len(rmse) // 2]:.2f} m, max {rmse[-1]:.2f} m")
+    return 0
+
+
 def _cmd_demo(args) -> int:
     from driverstyle.demo import run_demo
 
@@ -215,6 +232,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("table", help="trajectory table (.parquet or .csv)")
     p.add_argument("--json", action="store_true", help="print a JSON list, one object per driver")
     p.set_defaults(func=_cmd_evaluate)
+
+    p = sub.add_parser("calibrate", help="fit IDM per driver by leader replay; write SUMO vTypes (+ profiles.json)",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("table", help="trajectory table with leaders (.parquet or .csv)")
+    p.add_argument("--out", required=True, help="profiles.xml to write; profiles.json goes beside it")
+    p.add_argument("--pooled", action="store_true", help="one parameter set for all drivers")
+    p.add_argument("--fit-delta", action="store_true", help="fit the IDM exponent too (default: δ = 4)")
+    p.add_argument("--workers", type=int, default=None, help="parallel processes (default: all cores)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the optimiser")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_calibrate)
 
     p = sub.add_parser("demo", help="the whole pipeline on the built-in scenario at a small size")
     p.add_argument("--out", required=True, help="output folder")

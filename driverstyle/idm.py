@@ -43,3 +43,38 @@ def idm_accel(
 def idm_step(speed: np.ndarray, acc: np.ndarray, dt: float) -> np.ndarray:
     """Next speed (m/s) after applying ``acc`` for ``dt`` s; speeds never go negative."""
     return np.maximum(0.0, speed + acc * dt)
+
+
+EMERGENCY_DECEL = 9.0  # m/s², SUMO's default emergencyDecel for passenger cars (our vTypes set it)
+
+
+def sumo_idm_next_speed(
+    speed: np.ndarray,
+    gap: np.ndarray,
+    leader_speed: np.ndarray,
+    *,
+    accel: np.ndarray,
+    decel: np.ndarray,
+    tau: np.ndarray,
+    min_gap: np.ndarray,
+    desired_speed: np.ndarray,
+    delta: np.ndarray,
+    dt: float,
+    emergency_decel: float = EMERGENCY_DECEL,
+) -> np.ndarray:
+    """Next speed (m/s) of a vehicle that SUMO drives with ``carFollowModel="IDM"``, one step of
+    ``dt`` s (SUMO's default ``stepping`` gives one IDM iteration per 0.1 s step).
+
+    SUMO does not apply the IDM acceleration raw: the IDM speed is capped by the maximum
+    acceleration and by the desired speed v0 (SUMO's "vehicle max speed" on the lane), and a
+    vehicle above v0 merely brakes comfortably (b) towards it unless IDM itself brakes harder,
+    which SUMO allows down to the emergency deceleration. Checked against SUMO's own runs in
+    ``tests/test_calibrate.py`` (to 1e-4 m/s per step).
+    """
+    acc = idm_accel(speed, gap, leader_speed, accel=accel, decel=decel, tau=tau, min_gap=min_gap,
+                    desired_speed=desired_speed, delta=delta)
+    candidate = np.minimum(speed + acc * dt, speed + accel * dt)
+    comfortable = np.maximum(0.0, speed - decel * dt)
+    capped = np.maximum(comfortable, np.minimum(desired_speed, candidate))
+    hard = np.maximum(candidate, speed - emergency_decel * dt)
+    return np.maximum(0.0, np.where(candidate >= comfortable, capped, hard))

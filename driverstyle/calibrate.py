@@ -1,0 +1,223 @@
+"""``calibrate``: IDM parameters per driver by leader replay, written as SUMO vehicle types.
+
+For each driver, SciPy's differential evolution minimises the spacing RMSE of its leader-replay
+segments (:mod:`driverstyle.replay`). The optimiser evaluates a whole population per step on a
+vectorised in-process replay that uses SUMO's IDM update (:func:`driverstyle.idm.sumo_idm_next_speed`,
+tested against SUMO), and the final parameters are replayed in SUMO itself, whose errors are the
+ones reported. Drivers are fitted in parallel processes.
+
+Bounds (SI units) are wide enough for highway and congested-arterial drivers alike, see
+:data:`BOUNDS`; δ stays 4 unless asked (it trades off against a and v0 and is poorly identified).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import multiprocessing
+import re
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from xml.sax.saxutils import quoteattr
+
+import numpy as np
+import pandas as pd
+from scipy.optimize import differential_evolution
+from tqdm.auto import tqdm
+
+from driverstyle.idm import sumo_idm_next_speed
+from driverstyle.replay import Segment, leader_replay, replay_metrics, replay_segments
+from driverstyle.table import atomic_write
+from driverstyle.types import DriverstyleError, IDMParams
+
+#: Search bounds: name → (low, high).
+BOUNDS: dict[str, tuple[float, float]] = {
+    "accel": (0.1, 5.0),  # a, m/s²
+    "decel": (0.1, 6.0),  # b, m/s²
+    "tau": (0.1, 4.0),  # T, s
+    "min_gap": (0.1, 10.0),  # s0, m
+    "desired_speed": (1.0, 45.0),  # v0, m/s
+    "delta": (1.0, 8.0),  # δ, only with fit_delta
+}
+COLLISION_PENALTY = 1e3  # m added to the RMSE of a candidate whose replay collides
+FITTED = ("accel", "decel", "tau", "min_gap", "desired_speed")
+
+
+@dataclass(frozen=True)
+class Profile:
+    """One driver's calibrated IDM and its leader-replay errors in SUMO."""
+
+    driver_id: str
+    style: str | None
+    accel: float
+    decel: float
+    tau: float
+    min_gap: float
+    desired_speed: float
+    delta: float
+    spacing_rmse: float  # m, in SUMO
+    spacing_nrmse: float
+    fit_rmse: float  # m, the optimiser's own (in-process) figure
+    segments: int
+
+    @property
+    def idm(self) -> IDMParams:
+        return IDMParams(self.accel, self.decel, self.tau, self.min_gap, self.desired_speed, self.delta)
+
+
+class _Batch:
+    """A driver's segments padded into arrays, to replay many parameter sets at once."""
+
+    def __init__(self, segments: list[Segment]) -> None:
+        self.dt = segments[0].dt
+        n = max(len(s.gap) for s in segments)
+        self.valid = np.zeros((len(segments), n), dtype=bool)
+        self.obs_gap = np.zeros((len(segments), n))
+        self.leader_speed = np.zeros((len(segments), n))
+        self.speed0 = np.array([s.speed[0] for s in segments])
+        for i, s in enumerate(segments):
+            m = len(s.gap)
+            # SUMO's replay records the steps before the last leader speed; so does this one.
+            self.valid[i, : m - 1] = True
+            self.obs_gap[i, :m] = s.gap
+            self.leader_speed[i, :m] = s.leader_speed
+            self.leader_speed[i, m:] = s.leader_speed[-1]
+        self.n_valid = self.valid.sum()
+
+    def rmse(self, params: np.ndarray) -> np.ndarray:
+        """Spacing RMSE (m) of each column of ``params`` (6 × P: a, b, T, s0, v0, δ)."""
+        p = {name: params[i][:, None] for i, name in enumerate(("accel", "decel", "tau", "min_gap", "desired_speed", "delta"))}
+        n_pop, (n_seg, n_steps) = params.shape[1], self.valid.shape
+        speed = np.broadcast_to(self.speed0, (n_pop, n_seg)).copy()
+        gap = np.broadcast_to(self.obs_gap[:, 0], (n_pop, n_seg)).copy()
+        sq = ((gap - self.obs_gap[:, 0]) ** 2).sum(axis=1)
+        collided = np.zeros(n_pop, dtype=bool)
+        for k in range(n_steps - 1):
+            speed = sumo_idm_next_speed(speed, gap, self.leader_speed[:, k], dt=self.dt, **p)
+            # SUMO's Euler update: both vehicles move by their new speeds.
+            gap = gap + (self.leader_speed[:, k + 1] - speed) * self.dt
+            valid = self.valid[:, k + 1]
+            collided |= ((gap <= 0) & valid).any(axis=1)
+            gap = np.maximum(gap, 1e-3)
+            sq += (((gap - self.obs_gap[:, k + 1]) ** 2) * valid).sum(axis=1)
+        return np.sqrt(sq / self.n_valid) + COLLISION_PENALTY * collided
+
+
+def _fit(job: tuple) -> tuple[str, np.ndarray, float]:
+    driver_id, segments, fit_delta, seed, maxiter, popsize = job
+    batch = _Batch(segments)
+    names = FITTED + (("delta",) if fit_delta else ())
+    bounds = [BOUNDS[n] for n in names]
+
+    def objective(x: np.ndarray) -> np.ndarray:
+        x = np.atleast_2d(x.T).T  # (n_params, P)
+        full = np.vstack([x, np.full((1, x.shape[1]), 4.0)]) if not fit_delta else x
+        return batch.rmse(full)
+
+    result = differential_evolution(
+        objective, bounds, vectorized=True, updating="deferred", seed=seed, maxiter=maxiter,
+        popsize=popsize, tol=1e-6, polish=False,
+    )
+    best = np.r_[result.x, 4.0] if not fit_delta else result.x
+    return driver_id, best, float(result.fun)
+
+
+def calibrate(
+    table: pd.DataFrame,
+    *,
+    pooled: bool = False,
+    fit_delta: bool = False,
+    workers: int | None = None,
+    seed: int = 0,
+    maxiter: int = 60,
+    popsize: int = 12,
+    progress: bool = True,
+) -> list[Profile]:
+    """Fit IDM per driver of ``table`` (or one set for all with ``pooled``); check it in SUMO."""
+    segments = replay_segments(table)
+    if not segments:
+        raise DriverstyleError("the table has no episode that follows one leader for 5 s or more; calibration needs leaders")
+    by_driver: dict[str, list[Segment]] = {}
+    for s in segments:
+        by_driver.setdefault("pooled" if pooled else s.driver_id, []).append(s)
+    jobs = [(d, segs, fit_delta, seed, maxiter, popsize) for d, segs in sorted(by_driver.items())]
+    workers = max(1, min(workers or multiprocessing.cpu_count(), len(jobs)))
+    fits = {}
+    bar = tqdm(total=len(jobs), desc="calibrate", unit="driver", disable=None if progress else True)
+    if workers == 1:
+        for job in jobs:
+            d, x, f = _fit(job)
+            fits[d] = (x, f)
+            bar.update()
+    else:
+        # fork keeps start-up cheap; workers only run numpy and SciPy.
+        with multiprocessing.get_context("fork").Pool(workers) as pool:
+            for d, x, f in pool.imap_unordered(_fit, jobs):
+                fits[d] = (x, f)
+                bar.update()
+    bar.close()
+
+    drivers = sorted({s.driver_id for s in segments})
+    params = {d: IDMParams(*fits["pooled" if pooled else d][0]) for d in drivers}
+    checked = replay_metrics(leader_replay(table, idm=params, progress=progress))
+    styles = table.groupby("driver_id")["style"].first() if "style" in table.columns else pd.Series(dtype=str)
+    profiles = []
+    for d in drivers:
+        p = params[d]
+        profiles.append(Profile(
+            driver_id=d, style=str(styles[d]) if d in styles.index else None,
+            accel=p.accel, decel=p.decel, tau=p.tau, min_gap=p.min_gap, desired_speed=p.desired_speed, delta=p.delta,
+            spacing_rmse=float(checked.loc[d, "spacing_rmse"]), spacing_nrmse=float(checked.loc[d, "spacing_nrmse"]),
+            fit_rmse=fits["pooled" if pooled else d][1], segments=len(by_driver.get(d, by_driver.get("pooled"))),
+        ))
+    return profiles
+
+
+def _sumo_id(text: str) -> str:
+    # SUMO ids must not hold spaces and some separators; keep them readable.
+    return re.sub(r"[^A-Za-z0-9_.\-]", "_", text)
+
+
+def profiles_xml(profiles: list[Profile]) -> str:
+    """SUMO additional file: one IDM vType per driver, one vTypeDistribution per style.
+
+    The desired speed v0 is the vType's ``maxSpeed`` (speedFactor 1, speedDev 0), SUMO's usual
+    way to give IDM its v0; load with ``sumo -a profiles.xml``.
+    """
+    lines = ['<?xml version="1.0" encoding="UTF-8"?>\n',
+             "<!-- driverstyle calibrate: IDM per driver, fitted by leader replay (SI units) -->\n", "<additional>\n"]
+    for p in profiles:
+        lines.append(
+            f'    <vType id={quoteattr("driver_" + _sumo_id(p.driver_id))} carFollowModel="IDM" '
+            f'accel="{p.accel:.4f}" decel="{p.decel:.4f}" tau="{p.tau:.4f}" minGap="{p.min_gap:.4f}" '
+            f'maxSpeed="{p.desired_speed:.4f}" delta="{p.delta:.4f}" speedFactor="1" speedDev="0"/>\n'
+        )
+    groups: dict[str, list[str]] = {}
+    for p in profiles:
+        groups.setdefault(p.style or "all", []).append("driver_" + _sumo_id(p.driver_id))
+    for style, ids in sorted(groups.items()):
+        lines.append(f'    <vTypeDistribution id={quoteattr("style_" + _sumo_id(style))} vTypes="{" ".join(ids)}"/>\n')
+    lines.append("</additional>\n")
+    return "".join(lines)
+
+
+def write_profiles(profiles: list[Profile], out: str | Path) -> tuple[Path, Path]:
+    """Write ``out`` (.xml) and the JSON beside it, both atomically."""
+    out = Path(out)
+    if out.suffix.lower() != ".xml":
+        raise DriverstyleError(f"{out}: the profiles file must end in .xml (the JSON goes beside it)")
+    rows = [{k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in asdict(p).items()} for p in profiles]
+    json_path = out.with_suffix(".json")
+    atomic_write(out, lambda tmp: tmp.write_text(profiles_xml(profiles)))
+    atomic_write(json_path, lambda tmp: tmp.write_text(json.dumps(rows, indent=2)))
+    return out, json_path
+
+
+def load_profiles(path: str | Path) -> dict[str, IDMParams]:
+    """``profiles.json`` → IDM per driver (for ``evaluate``)."""
+    path = Path(path)
+    try:
+        rows = json.loads(path.read_text())
+        return {str(r["driver_id"]): IDMParams(r["accel"], r["decel"], r["tau"], r["min_gap"], r["desired_speed"], r["delta"]) for r in rows}
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise DriverstyleError(f"{path}: not a driverstyle profiles.json ({type(exc).__name__}: {exc})") from None
