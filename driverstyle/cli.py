@@ -105,29 +105,10 @@ def _cmd_drive(args) -> int:
 
 
 def _cmd_evaluate(args) -> int:
-    from driverstyle.learn.model import load
-    from driverstyle.learn.train import accel_rmse_per_driver
-    from driverstyle.metrics import episode_stats
-    from driverstyle.replay import leader_replay, replay_metrics, replay_segments
+    from driverstyle.evaluate import evaluate
     from driverstyle.table import read_table
 
-    model = load(args.model)
-    table = read_table(args.table)
-    rmse = accel_rmse_per_driver(model, table)
-    eps = episode_stats(table)
-    replay = replay_metrics(leader_replay(table, model=model, progress=not args.json)) if replay_segments(table) else None
-    rows = []
-    for d, value in rmse.items():
-        closed = replay.loc[d] if replay is not None and d in replay.index else None
-        rows.append({
-            "driver_id": d,
-            "episodes": int((eps["driver_id"] == d).sum()),
-            "accel_rmse": value,
-            "spacing_rmse": None if closed is None else float(closed["spacing_rmse"]),
-            "spacing_nrmse": None if closed is None else float(closed["spacing_nrmse"]),
-            "speed_rmse": None if closed is None else float(closed["speed_rmse"]),
-            "collisions": None if closed is None else int(closed["collisions"]),
-        })
+    rows = evaluate(args.model, read_table(args.table), progress=not args.json)
     if args.json:
         print(json.dumps(rows, indent=2))
     else:
@@ -228,7 +209,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_drive)
 
     p = sub.add_parser("evaluate", help="errors of a model per driver: open-loop accel RMSE, leader replay in SUMO")
-    p.add_argument("model", help="model file from train")
+    p.add_argument("model", help="model.pt from train, or profiles.json from calibrate")
     p.add_argument("table", help="trajectory table (.parquet or .csv)")
     p.add_argument("--json", action="store_true", help="print a JSON list, one object per driver")
     p.set_defaults(func=_cmd_evaluate)

@@ -68,3 +68,18 @@ def test_calibrate_needs_leaders(capsys, demos, tmp_path):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "leader" in err[0]
     assert not (tmp_path / "p.xml").exists() and not (tmp_path / "p.json").exists()
+
+
+def test_evaluate_takes_profiles_json_on_the_same_footing(capsys, demos, tmp_path):
+    truth = {d: IDMParams.from_columns(g.iloc[0]) for d, g in demos.groupby("driver_id")}
+    from driverstyle.calibrate import Profile
+
+    profiles = [Profile(d, None, *[getattr(p, k) for k in PARAMS], 0.0, 0.0, 0.0, 1) for d, p in truth.items()]
+    _, js = write_profiles(profiles, tmp_path / "truth.xml")
+    table = tmp_path / "demos.parquet"
+    demos.to_parquet(table)
+    capsys.readouterr()
+    assert main(["evaluate", str(js), str(table), "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    # The true IDM explains its own SUMO demonstrations open loop and closed loop.
+    assert all(r["accel_rmse"] < 1e-3 and r["spacing_rmse"] < 0.05 and r["collisions"] == 0 for r in rows), rows
