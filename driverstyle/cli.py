@@ -137,6 +137,21 @@ def _cmd_calibrate(args) -> int:
     return 0
 
 
+def _cmd_import(args) -> int:
+    from driverstyle.importers import import_fcd, import_ngsim
+    from driverstyle.table import check_output_path, write_table
+
+    out = check_output_path(args.out)
+    if args.format == "ngsim":
+        result = import_ngsim(args.file, min_duration=args.min_duration, period=args.period)
+    else:
+        result = import_fcd(args.file, by=args.by, vtypes=args.vtypes)
+    write_table(result.table, out)
+    print(result.summary())
+    print(f"wrote {out}")
+    return 0
+
+
 def _cmd_demo(args) -> int:
     from driverstyle.demo import run_demo
 
@@ -213,6 +228,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("table", help="trajectory table (.parquet or .csv)")
     p.add_argument("--json", action="store_true", help="print a JSON list, one object per driver")
     p.set_defaults(func=_cmd_evaluate)
+
+    p = sub.add_parser("import", help="real or simulated trajectories (NGSIM, SUMO FCD) into the table",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("format", choices=("ngsim", "fcd"), help="input format")
+    p.add_argument("file", help="NGSIM trajectory file or extract (.csv/.txt/.parquet), or SUMO FCD (.xml/.xml.gz)")
+    p.add_argument("--out", required=True, help="output table (.parquet or .csv)")
+    p.add_argument("--min-duration", type=float, default=5.0, help="ngsim: drop leader-follower pairs shorter than this, s")
+    p.add_argument("--period", default=None, help="ngsim: qualifier of the driver ids (default: from the file name)")
+    p.add_argument("--by", choices=("vehicle", "type"), default="vehicle", help="fcd: one driver per vehicle or per vType")
+    p.add_argument("--vtypes", default=None, help="fcd: routes/additional file with the vTypes' lengths")
+    p.set_defaults(func=_cmd_import)
 
     p = sub.add_parser("calibrate", help="fit IDM per driver by leader replay; write SUMO vTypes (+ profiles.json)",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)

@@ -22,6 +22,11 @@ class TableError(DriverstyleError):
     """A trajectory table that is unreadable or breaks the contract of DESIGN.md."""
 
 
+class ImportFormatError(TableError):
+    """A file given to ``import`` that is not in the format it claims (not NGSIM, not FCD,
+    missing columns, mixed units)."""
+
+
 class StyleError(DriverstyleError):
     """An unknown style or an invalid style definition."""
 

@@ -102,13 +102,15 @@ class SumoSim(Simulator):
 
     name = "sumo"
 
-    def __init__(self, scenario: Scenario, *, mobil: MobilParams | None = None) -> None:
+    def __init__(self, scenario: Scenario, *, mobil: MobilParams | None = None, extra_args: tuple[str, ...] = ()) -> None:
+        """``extra_args``: further SUMO options for every episode, e.g. ``("--fcd-output", "x.xml")``."""
         global _active
         if _active is not None and not _active._closed:
             raise DriverstyleError("libsumo runs one simulation per process: close the open SumoSim first")
         self.scenario = scenario
         self.mobil = mobil or scenario.mobil
         self.dt = scenario.step_length
+        self.extra_args = tuple(str(a) for a in extra_args)
         self._tmp = tempfile.TemporaryDirectory(prefix="driverstyle-sumo-")
         self._started = False
         self._closed = False
@@ -126,6 +128,7 @@ class SumoSim(Simulator):
             "-r", str(routes),
             "--seed", str(int(seed) % 2**31),
             "--end", f"{duration + 10 * self.dt:.3f}",
+            *self.extra_args,
         ]
 
     def reset(self, spec: EpisodeSpec, *, tracked: tuple[str, ...] = ("ego",), controlled: bool = False) -> FollowerState:
@@ -188,9 +191,10 @@ class SumoSim(Simulator):
         if spec.leader_speeds is not None:
             # Leader replay: the record drives the leader; nothing in SUMO may override it.
             libsumo.vehicle.setSpeedMode("leader", SPEED_MODE_RAW)
-        self._start_pos = np.array([v.position for v in spec.vehicles])[self._tracked_idx]
         self._present = np.ones(n, dtype=bool)
         self._read_state()
+        # Distances count from where SUMO put each vehicle (routes files round departPos).
+        self._start_pos = self._pos[self._tracked_idx].copy()
         return self._follower_state(np.zeros(len(self._tracked), dtype=bool))
 
     def _read_state(self) -> None:
