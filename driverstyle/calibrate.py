@@ -59,6 +59,7 @@ class Profile:
     spacing_nrmse: float
     fit_rmse: float  # m, the optimiser's own (in-process) figure
     segments: int
+    replay_steps: int = 0  # simulated steps the optimiser spent: candidates evaluated × steps replayed
 
     @property
     def idm(self) -> IDMParams:
@@ -103,7 +104,7 @@ class _Batch:
         return np.sqrt(sq / self.n_valid) + COLLISION_PENALTY * collided
 
 
-def _fit(job: tuple) -> tuple[str, np.ndarray, float]:
+def _fit(job: tuple) -> tuple[str, np.ndarray, float, int]:
     driver_id, segments, fit_delta, seed, maxiter, popsize = job
     batch = _Batch(segments)
     names = FITTED + (("delta",) if fit_delta else ())
@@ -119,7 +120,7 @@ def _fit(job: tuple) -> tuple[str, np.ndarray, float]:
         popsize=popsize, tol=1e-6, polish=False,
     )
     best = np.r_[result.x, 4.0] if not fit_delta else result.x
-    return driver_id, best, float(result.fun)
+    return driver_id, best, float(result.fun), int(result.nfev) * int(batch.n_valid)
 
 
 def calibrate(
@@ -146,14 +147,14 @@ def calibrate(
     bar = tqdm(total=len(jobs), desc="calibrate", unit="driver", disable=None if progress else True)
     if workers == 1:
         for job in jobs:
-            d, x, f = _fit(job)
-            fits[d] = (x, f)
+            d, *fit = _fit(job)
+            fits[d] = fit
             bar.update()
     else:
         # fork keeps start-up cheap; workers only run numpy and SciPy.
         with multiprocessing.get_context("fork").Pool(workers) as pool:
-            for d, x, f in pool.imap_unordered(_fit, jobs):
-                fits[d] = (x, f)
+            for d, *fit in pool.imap_unordered(_fit, jobs):
+                fits[d] = fit
                 bar.update()
     bar.close()
 
@@ -169,6 +170,7 @@ def calibrate(
             accel=p.accel, decel=p.decel, tau=p.tau, min_gap=p.min_gap, desired_speed=p.desired_speed, delta=p.delta,
             spacing_rmse=float(checked.loc[d, "spacing_rmse"]), spacing_nrmse=float(checked.loc[d, "spacing_nrmse"]),
             fit_rmse=fits["pooled" if pooled else d][1], segments=len(by_driver.get(d, by_driver.get("pooled"))),
+            replay_steps=fits["pooled" if pooled else d][2],
         ))
     return profiles
 
