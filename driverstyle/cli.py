@@ -152,6 +152,21 @@ def _cmd_import(args) -> int:
     return 0
 
 
+def _cmd_identify(args) -> int:
+    from driverstyle.identify import identify
+    from driverstyle.learn.model import load
+    from driverstyle.table import read_table
+
+    rows = identify(load(args.model), read_table(args.table))
+    if args.json:
+        print(json.dumps(rows, indent=2))
+    else:
+        print(f"{'episode':<32} {'driver':<22} {'style':<14} {'score':>8}  top 5")
+        for r in rows:
+            print(f"{r['episode_id']:<32} {r['driver_id']:<22} {str(r['style']):<14} {r['score']:>8.3f}  {' '.join(r['top'])}")
+    return 0
+
+
 def _cmd_demo(args) -> int:
     from driverstyle.demo import run_demo
 
@@ -228,6 +243,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("table", help="trajectory table (.parquet or .csv)")
     p.add_argument("--json", action="store_true", help="print a JSON list, one object per driver")
     p.set_defaults(func=_cmd_evaluate)
+
+    p = sub.add_parser("identify", help="which known driver and style each episode of a table resembles")
+    p.add_argument("model", help="Style BC model.pt")
+    p.add_argument("table", help="trajectory table (.parquet or .csv)")
+    p.add_argument("--json", action="store_true", help="print a JSON list, one object per episode")
+    p.set_defaults(func=_cmd_identify)
 
     p = sub.add_parser("import", help="real or simulated trajectories (NGSIM, SUMO FCD) into the table",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)

@@ -67,3 +67,15 @@ def test_bad_inputs_exit_2_with_one_line(trained, capsys, tmp_path):
     err = capsys.readouterr().err.strip()
     assert "leader_speed" in err and len(err.splitlines()) == 1
     assert list(tmp_path.glob("*.pt")) == [foreign] and not (tmp_path / "r.parquet").exists()
+
+
+def test_identify_json(trained, capsys):
+    _, demos, model = trained
+    capsys.readouterr()
+    assert main(["identify", str(model), str(demos), "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert len(rows) == 6  # 3 drivers × 2 episodes
+    known = {"aggressive_00", "conservative_00", "keep_speed_00"}
+    for r in rows:
+        assert r["driver_id"] in known and r["top"][0] == r["driver_id"] and set(r["top"]) == known
+        assert r["style"] == r["driver_id"].rsplit("_", 1)[0]
