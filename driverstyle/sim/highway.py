@@ -1,0 +1,468 @@
+"""The highway-env adapter: a driverstyle :class:`~driverstyle.scenario.EpisodeSpec` in ``highway-v0``.
+
+highway-env (``HighwayEnv``, the class behind ``gymnasium.make("highway-v0")``) runs the episode:
+its road, its vehicles, its loop (``env.step`` → ``road.act`` → ``road.step``), its MOBIL, its
+lateral steering controller and bicycle kinematics, and its rectangle collision check. The adapter
+builds the scene from the spec and, where highway-env's defaults differ from SUMO, swaps in SUMO's
+behaviour so that an expert driven in both simulators drives the same.
+
+Set-up (every choice, with its reason)
+--------------------------------------
+- Road: ``lanes`` straight parallel lanes of ``edge_length`` m along +x, lane width 4 m, speed
+  limit ``scenario.speed_limit`` (``HighwayEnv._create_road`` hard-codes 30 m/s and 10 km, so the
+  adapter builds the network itself). highway-env numbers lanes from the left (``LANE_RIGHT`` is
+  id + 1): driverstyle lane ``k`` (0 = rightmost) is highway-env lane ``lanes − 1 − k``.
+- Vehicles: the spec's, at its lanes, speeds and positions. highway-env places a vehicle by its
+  centre, driverstyle by its front bumper: centre = front − length/2. ``vehicles_count`` is 0 and
+  ``randomize_behavior`` is never called (the adapter creates every vehicle itself).
+- Frequencies: ``simulation_frequency`` = ``policy_frequency`` = 1/dt, so one ``env.step`` is one
+  simulator step. highway-env's frequencies are whole Hz: a dt that is not 1/n s (e.g. 0.3 s) is
+  refused with :class:`~driverstyle.types.SimulationError`.
+- Ego action: ``ContinuousAction(longitudinal=True, lateral=False)`` with ``acceleration_range``
+  :data:`ACCEL_RANGE` = [−9, 5] m/s² (−9 is SUMO's emergency deceleration, our vTypes' limit; +5
+  is well above the built-in styles' IDM ``a``, ≤ 2.8 m/s²; ``accel_range=`` widens it). :meth:`HighwaySim.step` maps m/s² into highway-env's
+  [−1, 1] and highway-env maps it back (exact to ~1e-15 m/s²); commands outside the range are
+  clipped by highway-env (``clip=True``) and counted in :attr:`HighwaySim.clipped_commands`.
+  Several tracked vehicles use ``MultiAgentAction`` over the same ``ContinuousAction``.
+- Observation: ``AttributesObservation`` with no attributes (nothing is computed; driverstyle
+  reads the vehicles, not highway-env's observation); no rendering.
+
+Where highway-env differs from SUMO, and what the adapter does about it
+-----------------------------------------------------------------------
+1. IDM law. highway-env's ``IDMVehicle`` uses class-level parameters (a = 3, b = 5, T = 1.5,
+   s0 = 10 m including a vehicle length), an unclipped dynamic gap term and centre-to-centre
+   distances, and clips the result at ±6 m/s². Every vehicle here is driven by SUMO's IDM update
+   :func:`~driverstyle.idm.sumo_idm_next_speed` with its own spec parameters (a, b, T, s0, v0, δ)
+   and the bumper-to-bumper gap; MOBIL's predictions use :func:`~driverstyle.idm.idm_accel` with
+   each predicted vehicle's own parameters (as :mod:`driverstyle.sim.mobil` does for SUMO).
+2. Integration. highway-env moves a vehicle with its old speed, then updates the speed (forward
+   Euler) and lets speeds go negative (``MIN_SPEED`` −40). SUMO updates the speed first and moves
+   with the new one. Here: speed[t+dt] = max(0, speed[t] + a·dt) (the table contract; IDM vehicles
+   take SUMO's next speed directly), then position += speed[t+dt]·dt along the heading.
+3. Update order. Both are synchronous: every vehicle decides on the state at t, then all move.
+   The adapter's vectorised IDM pass reads one snapshot of the road taken at the start of
+   ``road.act`` (``Road.neighbour_vehicles`` is replaced by a vectorised equivalent over the same
+   snapshot: same lane membership, margin 1 m, same front/rear rule).
+4. Speed caps. highway-env caps at ``MAX_SPEED`` 40 m/s and clips IDM to the lane's speed limit;
+   SUMO caps at the vehicle's v0 only. Here v0 is the only cap (the speed limit is informative).
+5. Leader replay. The vehicle ``leader`` takes ``spec.leader_speeds[k+1]`` as its speed at step
+   k + 1, like SUMO's ``setSpeed`` with speed mode 0.
+6. Crashes. highway-env pushes colliding vehicles apart and brakes them to a stop; SUMO (with
+   ``collision.action="warn"``) lets them drive on. Here they drive on; a tracked vehicle's
+   ``collided`` is highway-env's rectangle test in that step (``crashed`` is cleared each step).
+   Only the tracked vehicles check collisions (as ``highway-fast-v0`` does for the others).
+7. MOBIL schedule. highway-env decides when its timer exceeds ``LANE_CHANGE_DELAY``, timers
+   starting at (x + y)·π mod delay and the period drifting with float sums (1.1 s at 10 Hz). Here
+   each vehicle decides exactly every ``decision_interval`` s at SumoSim's seeded phases. Politeness,
+   threshold and safe braking are the scenario's :class:`~driverstyle.scenario.MobilParams`; the
+   ego and the leader never change lanes.
+
+Effect, on the 60-s expert leader replay of ``tests/test_highway.py`` (a 15–30 m/s sinusoid and a
+−6 m/s² brake to 2 m/s): highway-env's own ``IDMVehicle`` with the expert's parameters (as class
+attributes, s0 + length as its ``DISTANCE_WANTED``) ends 1.98 m RMSE (7.4 m at worst) from SUMO's
+follower gap; this adapter 3e-15 m.
+
+What cannot be matched (README section)
+---------------------------------------
+- Lane changes take time in highway-env (a steering controller, ~2–3 s for a 4 m lane) and are
+  instantaneous in SUMO. Meanwhile the changer's longitudinal progress is speed·cos(heading)·dt
+  (slightly less than SUMO's), it brakes for the leaders of both lanes (highway-env's rule), it
+  counts as a vehicle of both lanes for followers while within 3 m of a lane's centre, and it
+  stays in its old lane (index, reported lane) until it is closer to the new lane's centre.
+- MOBIL details: highway-env examines the left lane then the right one and keeps the last that
+  passes (SumoSim keeps the larger incentive), does not check the changer's own braking, skips
+  vehicles slower than 1 m/s, and aborts a change when another vehicle merges into the same lane
+  nearby (SumoSim accepts simultaneous changes one at a time, largest incentive first). So the
+  background's lane changes, hence cut-ins in front of the ego, differ between the simulators.
+- Collisions are rectangle overlaps in highway-env (a lateral overlap during a lane change
+  counts) and same-lane negative gaps in SUMO.
+- Vehicles leaving the road: SUMO removes a vehicle at the end of the edge, highway-env lets it
+  drive on past the lane's end. Episodes stay within ``Scenario.max_duration``.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from types import SimpleNamespace
+
+import numpy as np
+
+from driverstyle.idm import idm_accel, sumo_idm_next_speed
+from driverstyle.scenario import EpisodeSpec, MobilParams, Scenario, VehicleSpec
+from driverstyle.sim.base import FollowerState, Simulator
+from driverstyle.types import GAP_RANGE, DriverstyleError, SimulationError
+
+#: Acceleration range (m/s²) of the ego's ``ContinuousAction``: SUMO's emergency deceleration to
+#: above any IDM maximum acceleration of the built-in styles.
+ACCEL_RANGE: tuple[float, float] = (-9.0, 5.0)
+LANE_WIDTH = 4.0  # m, highway-env's StraightLane.DEFAULT_WIDTH
+LANE_MARGIN = 1.0  # m beyond half a lane width where highway-env's neighbour search still sees a vehicle
+_IDM_FIELDS = ("accel", "decel", "tau", "min_gap", "desired_speed", "delta")
+_MOBIL_PHASE_KEY = 0x4D4F42  # SumoSim's stream key for the MOBIL decision phases
+_NODES = ("0", "1")  # highway-env's node names of a straight road
+
+
+def _frequency(dt: float) -> int:
+    """highway-env's frequency (Hz) for a step of ``dt`` s; it must be a whole number."""
+    hz = 1.0 / dt if dt > 0 else math.inf
+    if not math.isfinite(hz) or abs(hz - round(hz)) > 1e-6:
+        raise SimulationError(f"highway-env steps at a whole number of Hz: a {dt} s step ({hz:.4g} Hz) cannot be matched")
+    return int(round(hz))
+
+
+@functools.cache
+def _highway() -> SimpleNamespace:
+    """Import highway-env (1.3 s, pulls in pygame) on first use and build the adapter's classes."""
+    from highway_env.envs.highway_env import HighwayEnv
+    from highway_env.road.lane import AbstractLane
+    from highway_env.road.road import Road, RoadNetwork
+    from highway_env.vehicle.behavior import IDMVehicle
+
+    class SpecRoad(Road):
+        """highway-env's road of straight parallel lanes (lane k along y = k·W from x = 0), whose
+        local lane coordinates are (x, y − k·W); neighbour queries are vectorised over a snapshot
+        of the vehicles taken once per step, before anybody acts."""
+
+        def __init__(self, *, network, np_random, dt: float, idm: dict[str, np.ndarray],
+                     leader_speeds: tuple[float, ...] | None, due_at: np.ndarray, interval: float) -> None:
+            super().__init__(network=network, np_random=np_random, record_history=False)
+            self.dt = dt
+            self.idm = idm
+            self.leader_speeds = leader_speeds
+            self.due_at = due_at  # s, each vehicle's next MOBIL decision (inf: never)
+            self.interval = interval
+            self.k = 0  # steps done
+            self.lane_changes = 0  # lane changes started (MOBIL decisions to change)
+            self.lane_length = network.get_lane((*_NODES, 0)).length
+            self._stale = True
+
+        def snapshot(self) -> None:
+            if not self._stale:
+                return
+            vs = self.vehicles
+            self.x = np.array([v.position[0] for v in vs])
+            self.y = np.array([v.position[1] for v in vs])
+            self.speed = np.array([v.speed for v in vs])
+            self.length = np.array([v.LENGTH for v in vs])
+            self.lane = np.array([v.lane_index[2] for v in vs])
+            n_lanes = len(self.network.graph[_NODES[0]][_NODES[1]])
+            centre = np.arange(n_lanes)[:, None] * LANE_WIDTH
+            # highway-env's Lane.on_lane(margin=1): |lateral| ≤ W/2 + 1 and within the lane's length.
+            along = (-AbstractLane.VEHICLE_LENGTH <= self.x) & (self.x < self.lane_length + AbstractLane.VEHICLE_LENGTH)
+            self.on_lane = (np.abs(self.y[None, :] - centre) <= LANE_WIDTH / 2 + LANE_MARGIN) & along[None, :]
+            self._accel_table = None
+            self._stale = False
+
+        def gap(self, follower, leader):
+            """Bumper-to-bumper gap (m) between vehicle indices (arrays broadcast): highway-env's
+            centre-to-centre lane distance less both half lengths."""
+            return self.x[leader] - self.x[follower] - (self.length[leader] + self.length[follower]) / 2
+
+        def next_speed(self, follower: int, leader: int) -> float:
+            """SUMO's IDM speed (m/s) at t + dt of vehicle ``follower`` behind ``leader`` (−1: none)."""
+            gap, lead_speed = (self.gap(follower, leader), self.speed[leader]) if leader >= 0 else (math.inf, math.nan)
+            own = {k: v[follower] for k, v in self.idm.items()}
+            return float(sumo_idm_next_speed(self.speed[follower], gap, lead_speed, dt=self.dt, **own))
+
+        def idm_accel(self, ego: int, front: int) -> float:
+            """IDM acceleration (m/s²) of vehicle ``ego`` behind vehicle ``front`` (−1: none), with
+            the ego's own parameters and the bumper-to-bumper gap, at the snapshot's instant.
+            MOBIL asks for many pairs one by one; all pairs are computed at once on the first ask."""
+            self.snapshot()
+            if self._accel_table is None:
+                everybody = np.arange(len(self.vehicles))
+                own = {k: v[:, None] for k, v in self.idm.items()}
+                self._accel_table = (
+                    idm_accel(self.speed[:, None], self.gap(everybody[:, None], everybody), self.speed[None, :], **own),  # [ego, front]
+                    idm_accel(self.speed, np.inf, np.nan, **self.idm),  # free road
+                )
+            behind, free = self._accel_table
+            return float(behind[ego, front] if front >= 0 else free[ego])
+
+        def _front_rear(self, i: int, lane: int) -> tuple[int, int]:
+            on = self.on_lane[lane].copy()
+            on[i] = False
+            s, x = self.x[i], self.x
+            front = np.flatnonzero(on & (x >= s))
+            rear = np.flatnonzero(on & (x < s))
+            f = int(front[np.argmin(x[front])]) if front.size else -1
+            r = int(rear[np.argmax(x[rear])]) if rear.size else -1
+            return f, r
+
+        def neighbour_vehicles(self, vehicle, lane_index=None):
+            """``Road.neighbour_vehicles`` (preceding, following) on this network, vectorised."""
+            lane_index = lane_index or vehicle.lane_index
+            self.snapshot()
+            f, r = self._front_rear(vehicle.slot, lane_index[2])
+            return (self.vehicles[f] if f >= 0 else None), (self.vehicles[r] if r >= 0 else None)
+
+        def leaders(self) -> tuple[np.ndarray, np.ndarray]:
+            """Every vehicle's preceding vehicle in its own lane (index, −1: none) and the
+            bumper-to-bumper gap to it (m, inf: none)."""
+            self.snapshot()
+            n = len(self.vehicles)
+            dx = self.x[None, :] - self.x[:, None]  # [follower, leader], centre to centre
+            ok = self.on_lane[self.lane] & (dx >= 0) & ~np.eye(n, dtype=bool)
+            dx = np.where(ok, dx, np.inf)
+            lead = np.argmin(dx, axis=1)
+            found = np.isfinite(dx[np.arange(n), lead])
+            return np.where(found, lead, -1), np.where(found, self.gap(np.arange(n), lead), np.inf)
+
+        def act(self) -> None:
+            self.snapshot()
+            lead, gap = self.leaders()
+            # SUMO's IDM for everybody at once, on the state at t; only IDM-driven vehicles use it.
+            self.idm_next = sumo_idm_next_speed(
+                self.speed, gap, self.speed[np.maximum(lead, 0)], dt=self.dt, **self.idm
+            )
+            t = self.k * self.dt
+            self.due = self.due_at <= t + 1e-9  # SumoSim's schedule test
+            self.due_at[self.due] += self.interval
+            for v in self.vehicles:
+                v.crashed = False  # collided means "in this step", as SUMO reports it
+                v.act()
+
+        def step(self, dt: float) -> None:
+            vs = self.vehicles
+            for v in vs:
+                v.step(dt)
+            # Road.step's pair loop, restricted to the pairs it would not skip: only the tracked
+            # vehicles check collisions (check_collisions), each pair once.
+            for v in vs:
+                if v.check_collisions:
+                    for other in vs:
+                        if other is not v and (not other.check_collisions or other.slot > v.slot):
+                            v.handle_collisions(other, dt)
+            self.k += 1
+            self._stale = True
+
+    class SpecVehicle(IDMVehicle):
+        """A vehicle of the spec: driven by SUMO's IDM with its own parameters (``idm``), by the
+        commands of :meth:`HighwaySim.step` (``command``) or by the replayed speeds (``script``)."""
+
+        def __init__(self, road: SpecRoad, spec: VehicleSpec, *, slot: int, hw_lane: int, mode: str,
+                     lane_changes: bool, mobil: MobilParams, check_collisions: bool) -> None:
+            self.LENGTH = spec.length  # before RoadObject.__init__, which derives the diagonal from it
+            centre = (spec.position - spec.length / 2, hw_lane * LANE_WIDTH)
+            super().__init__(road, centre, heading=0.0, speed=spec.speed, enable_lane_change=lane_changes)
+            self.slot = slot
+            self.mode = mode
+            self.next_speed = spec.speed
+            self.check_collisions = check_collisions
+            self.POLITENESS = mobil.politeness
+            self.LANE_CHANGE_MIN_ACC_GAIN = mobil.min_acc_gain
+            self.LANE_CHANGE_MAX_BRAKING_IMPOSED = mobil.max_braking_imposed
+            self.LANE_CHANGE_DELAY = mobil.decision_interval
+
+        def randomize_behavior(self) -> None:
+            pass  # the spec fixes every parameter
+
+        def acceleration(self, ego_vehicle=None, front_vehicle=None, rear_vehicle=None) -> float:
+            """IDM acceleration (m/s²) of ``ego_vehicle`` behind ``front_vehicle`` with the ego's
+            own parameters and the bumper-to-bumper gap (highway-env's MOBIL calls this)."""
+            if ego_vehicle is None:
+                return 0.0
+            return self.road.idm_accel(ego_vehicle.slot, -1 if front_vehicle is None else front_vehicle.slot)
+
+        def act(self, action: dict | None = None) -> None:
+            road = self.road
+            if self.mode == "command":
+                if action:  # from ContinuousAction; road.act calls again without one
+                    self.action = dict(action)
+                    return
+                self.next_speed = max(0.0, self.speed + self.action["acceleration"] * road.dt)
+            elif self.mode == "script":
+                ls = road.leader_speeds
+                self.next_speed = ls[min(road.k + 1, len(ls) - 1)]
+            else:
+                self.next_speed = float(road.idm_next[self.slot])
+                if self.enable_lane_change:
+                    # Decide on SumoSim's schedule: highway-env's MOBIL runs when timer > delay.
+                    self.timer = self.LANE_CHANGE_DELAY + 1.0 if road.due[self.slot] else 0.0
+                    target = self.target_lane_index
+                    self.change_lane_policy()
+                    road.lane_changes += self.target_lane_index != target
+                if self.lane_index != self.target_lane_index:
+                    # While changing, the stricter of both lanes' IDM (IDMVehicle.act's rule).
+                    front, _ = road.neighbour_vehicles(self, self.target_lane_index)
+                    alt = road.next_speed(self.slot, -1 if front is None else front.slot)
+                    self.next_speed = min(self.next_speed, alt)
+            steering = 0.0
+            if self.mode == "idm" and (self.lane_index != self.target_lane_index or self.heading != 0.0
+                                       or self.position[1] != self.target_lane_index[2] * LANE_WIDTH):
+                steering = float(np.clip(self.steering_control(self.target_lane_index),
+                                         -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE))
+            self.action = {"steering": steering, "acceleration": (self.next_speed - self.speed) / road.dt}
+
+        def step(self, dt: float) -> None:
+            # SUMO's order: the new speed first, then the move with it (highway-env: the reverse).
+            speed = self.next_speed
+            steering = self.action["steering"]
+            if steering == 0.0 and self.heading == 0.0:
+                self.position[0] += speed * dt
+            else:
+                beta = math.atan(0.5 * math.tan(steering))
+                self.position += speed * dt * np.array([math.cos(self.heading + beta), math.sin(self.heading + beta)])
+                self.heading += speed * math.sin(beta) / (self.LENGTH / 2) * dt
+            self.speed = speed
+            self.impact = None  # no push-apart: SUMO lets colliding vehicles drive on
+            self.on_state_update()
+
+        def on_state_update(self) -> None:
+            # get_closest_lane_index on parallel straight lanes: the nearest centre line (ties low).
+            n = len(self.road.network.graph[_NODES[0]][_NODES[1]])
+            k = min(max(math.ceil(self.position[1] / LANE_WIDTH - 0.5), 0), n - 1)
+            self.lane_index = (*_NODES, k)
+            self.lane = self.road.network.graph[_NODES[0]][_NODES[1]][k]
+
+    class SpecEnv(HighwayEnv):
+        """``highway-v0`` whose scene is built by :attr:`scene` (``env -> (road, controlled)``)."""
+
+        scene = None
+
+        def _reset(self) -> None:
+            if self.scene is None:
+                return super()._reset()  # the construction-time reset
+            self.road, self.controlled_vehicles = self.scene(self)
+
+    return SimpleNamespace(Env=SpecEnv, Road=SpecRoad, Vehicle=SpecVehicle, RoadNetwork=RoadNetwork)
+
+
+class HighwaySim(Simulator):
+    """``car_following``-type scenarios in highway-env, expert dynamics matched to SUMO's.
+
+    >>> with HighwaySim(scenario) as sim:        # doctest: +SKIP
+    ...     table = run_episode(sim, spec)
+    """
+
+    name = "highway-env"
+
+    def __init__(self, scenario: Scenario, *, mobil: MobilParams | None = None,
+                 accel_range: tuple[float, float] = ACCEL_RANGE) -> None:
+        lo, hi = (float(a) for a in accel_range)
+        if not lo < 0.0 < hi:
+            raise DriverstyleError(f"accel_range must contain 0 (m/s², low < 0 < high), got {accel_range!r}")
+        self.scenario = scenario
+        self.mobil = mobil or scenario.mobil
+        self.dt = scenario.step_length
+        self.accel_range = (lo, hi)
+        self._hz = _frequency(self.dt)
+        self.clipped_commands = 0  # commands outside accel_range in the current episode
+        self._hw = _highway()
+        self._env = self._hw.Env(config=self._config(1))
+        self._closed = False
+
+    def _config(self, n_controlled: int) -> dict:
+        action = {"type": "ContinuousAction", "longitudinal": True, "lateral": False,
+                  "acceleration_range": list(self.accel_range), "clip": True}
+        if n_controlled > 1:
+            action = {"type": "MultiAgentAction", "action_config": action}
+        return {
+            "observation": {"type": "AttributesObservation", "attributes": []},
+            "action": action,
+            "lanes_count": self.scenario.lanes,
+            "vehicles_count": 0,
+            "controlled_vehicles": n_controlled,
+            "simulation_frequency": self._hz,
+            "policy_frequency": self._hz,
+            "duration": 1e9,  # s; run_episode decides when to stop
+            "show_trajectories": False,
+            "offscreen_rendering": True,
+        }
+
+    # ----------------------------------------------------------------------------------------
+
+    def reset(self, spec: EpisodeSpec, *, tracked: tuple[str, ...] = ("ego",), controlled: bool = False) -> FollowerState:
+        if self._closed:
+            raise DriverstyleError("this HighwaySim is closed")
+        _frequency(spec.step_length)
+        if abs(spec.step_length - self.dt) > 1e-9:
+            raise SimulationError(f"episode step {spec.step_length} s differs from the scenario's {self.dt} s")
+        ids = [v.vehicle_id for v in spec.vehicles]
+        self._tracked = tuple(tracked)
+        for vid in self._tracked:
+            if vid not in ids:
+                raise SimulationError(f"tracked vehicle {vid!r} is not in the episode")
+        for v in spec.vehicles:
+            if not 0 <= v.lane < self.scenario.lanes:
+                raise SimulationError(f"vehicle {v.vehicle_id!r} in lane {v.lane}: the road has lanes 0..{self.scenario.lanes - 1}")
+        self._controlled = controlled
+        self.clipped_commands = 0
+        self._env.scene = functools.partial(self._build, spec)
+        self._env.reset(seed=int(spec.seed) % 2**31, options={"config": self._config(len(self._tracked))})
+        self._vehicles = self._env.controlled_vehicles
+        self._start = np.array([v.position[0] for v in self._vehicles])
+        return self._follower_state()
+
+    def _build(self, spec: EpisodeSpec, env) -> tuple:
+        hw, n_lanes = self._hw, self.scenario.lanes
+        network = hw.RoadNetwork.straight_road_network(
+            n_lanes, length=self.scenario.edge_length, speed_limit=self.scenario.speed_limit, nodes_str=_NODES
+        )
+        n = len(spec.vehicles)
+        idm = {k: np.array([getattr(v.idm, k) for v in spec.vehicles], dtype=float) for k in _IDM_FIELDS}
+        lane_changes = np.array([v.lane_changes and v.vehicle_id not in self._tracked for v in spec.vehicles], dtype=bool)
+        # SumoSim's decision phases: each vehicle every decision_interval s from a seeded phase.
+        phases = np.random.default_rng([spec.seed, _MOBIL_PHASE_KEY]).uniform(0.0, self.mobil.decision_interval, n)
+        road = hw.Road(network=network, np_random=env.np_random, dt=self.dt, idm=idm, leader_speeds=spec.leader_speeds,
+                       due_at=np.where(lane_changes, phases, np.inf), interval=self.mobil.decision_interval)
+        for slot, v in enumerate(spec.vehicles):
+            tracked = v.vehicle_id in self._tracked
+            if tracked and self._controlled:
+                mode = "command"
+            elif v.vehicle_id == "leader" and spec.leader_speeds is not None:
+                mode = "script"
+            else:
+                mode = "idm"
+            road.vehicles.append(hw.Vehicle(
+                road, v, slot=slot, hw_lane=n_lanes - 1 - v.lane, mode=mode, lane_changes=bool(lane_changes[slot]),
+                mobil=self.mobil, check_collisions=tracked,
+            ))
+        ids = [v.vehicle_id for v in spec.vehicles]
+        return road, [road.vehicles[ids.index(vid)] for vid in self._tracked]  # step()'s action order
+
+    def _follower_state(self) -> FollowerState:
+        road = self._env.road
+        road.snapshot()
+        lead, gap = road.leaders()
+        slots = np.array([v.slot for v in self._vehicles])
+        lead, gap = lead[slots], gap[slots]
+        near = (lead >= 0) & (gap <= GAP_RANGE)
+        x = road.x[slots]
+        return FollowerState(
+            t=round(road.k * self.dt, 9),
+            vehicle_ids=self._tracked,
+            position=x - self._start,
+            lane=self.scenario.lanes - 1 - road.lane[slots],
+            speed=road.speed[slots],
+            gap=np.where(near, gap, np.nan),
+            leader_speed=np.where(near, road.speed[np.maximum(lead, 0)], np.nan),
+            collided=np.array([v.crashed for v in self._vehicles], dtype=bool),
+        )
+
+    def step(self, accel: np.ndarray | None = None) -> FollowerState:
+        action = None
+        if self._controlled:
+            if accel is None or len(accel) != len(self._tracked):
+                raise SimulationError(f"step() needs one acceleration per tracked vehicle ({len(self._tracked)})")
+            lo, hi = self.accel_range
+            a = np.asarray(accel, dtype=float)
+            self.clipped_commands += int(np.count_nonzero((a < lo) | (a > hi)))
+            # m/s² → highway-env's [-1, 1]; ContinuousAction maps it back with utils.lmap.
+            scaled = -1.0 + 2.0 * (a - lo) / (hi - lo)
+            action = scaled[:1] if len(a) == 1 else tuple(scaled[i : i + 1] for i in range(len(a)))
+        self._env.step(action)
+        return self._follower_state()
+
+    @property
+    def lane_changes(self) -> int:
+        """Background lane changes started in the current episode (SumoSim's counterpart)."""
+        road = getattr(self._env, "road", None)
+        return getattr(road, "lane_changes", 0)
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        self._env.close()
