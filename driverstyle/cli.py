@@ -167,6 +167,22 @@ def _cmd_identify(args) -> int:
     return 0
 
 
+def _cmd_crosscheck(args) -> int:
+    from driverstyle.crosscheck import crosscheck, format_crosscheck, write_crosscheck
+    from driverstyle.learn.model import load
+    from driverstyle.types import DriverstyleError
+
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise DriverstyleError(f"{out}: exists and is not a folder")
+    results, rows = crosscheck(load(args.model), driver=args.driver, style=args.style, episodes=args.episodes,
+                               duration=args.duration, seed=args.seed, progress=not args.quiet)
+    path = write_crosscheck(results, rows, out)
+    print(format_crosscheck(results))
+    print(f"wrote {path}")
+    return 0
+
+
 def _cmd_demo(args) -> int:
     from driverstyle.demo import run_demo
 
@@ -243,6 +259,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("table", help="trajectory table (.parquet or .csv)")
     p.add_argument("--json", action="store_true", help="print a JSON list, one object per driver")
     p.set_defaults(func=_cmd_evaluate)
+
+    p = sub.add_parser("crosscheck", help="the same learned drivers in highway-env and in SUMO",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("model", help="model.pt from train")
+    who = p.add_mutually_exclusive_group()
+    who.add_argument("--driver", help="one driver id (default: every driver)")
+    who.add_argument("--style", help="every driver of this style")
+    p.add_argument("--episodes", type=int, default=5, help="free car_following episodes per driver and simulator")
+    p.add_argument("--duration", type=float, default=20.0, help="free episode length, s")
+    p.add_argument("--seed", type=int, default=2, help="seed of the episodes and the replayed leader")
+    p.add_argument("--out", required=True, help="output folder (crosscheck.json, episodes.parquet)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_crosscheck)
 
     p = sub.add_parser("identify", help="which known driver and style each episode of a table resembles")
     p.add_argument("model", help="Style BC model.pt")

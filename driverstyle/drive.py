@@ -110,7 +110,7 @@ def _label(rows: pd.DataFrame, who: dict[str, str], model, k: int, scenario: str
     return rows
 
 
-def _episodes(model, drivers: list[str], sc, *, episodes: int, duration: float, seed: int):
+def rollout_episodes(model, drivers: list[str], sc, *, episodes: int, duration: float, seed: int):
     """(driver id, episode number, seed, ego IDM, spec) of every rollout; the seeds depend on the
     driver's place in the model, so a driver meets the same traffic whoever else is driven."""
     for driver_id in drivers:
@@ -123,7 +123,7 @@ def _episodes(model, drivers: list[str], sc, *, episodes: int, duration: float, 
             yield driver_id, k, ep_seed, idm, spec
 
 
-def _checked(model, scenario: str, duration: float, episodes: int, controlled: int):
+def checked_scenario(model, scenario: str, duration: float, episodes: int, controlled: int):
     if episodes < 1 or controlled < 1:
         raise DriverstyleError(f"episodes and controlled must be ≥ 1, got {episodes} and {controlled}")
     sc = load_scenario(scenario)
@@ -152,11 +152,11 @@ def drive(
     With ``controlled > 1`` each simulation also hands the nearest background vehicles to the
     policy, the drivers cycling through the chosen ones; every controlled vehicle is an episode.
     """
-    sc, duration = _checked(model, scenario, duration, episodes, controlled)
+    sc, duration = checked_scenario(model, scenario, duration, episodes, controlled)
     drivers = choose_drivers(model, driver=driver, style=style, all_drivers=all_drivers)
     frames, collisions = [], 0
     with SumoSim(sc) as sim, tqdm(total=len(drivers) * episodes, desc="drive", unit="episode", disable=None if progress else True) as bar:
-        for driver_id, k, ep_seed, idm, spec in _episodes(model, drivers, sc, episodes=episodes, duration=duration, seed=seed):
+        for driver_id, k, ep_seed, idm, spec in rollout_episodes(model, drivers, sc, episodes=episodes, duration=duration, seed=seed):
             spec, tracked = _with_controlled(spec, idm, controlled)
             # The ego is the chosen driver; further controlled vehicles cycle through the others.
             d_pos = drivers.index(driver_id)
@@ -175,13 +175,13 @@ def drive_experts(
 ) -> DriveResult:
     """The same episodes as :func:`drive`, the ego driven by SUMO's IDM with each driver's true
     parameters (those the model kept from its ``generate`` table): the reference a clone meets."""
-    sc, duration = _checked(model, scenario, duration, episodes, 1)
+    sc, duration = checked_scenario(model, scenario, duration, episodes, 1)
     missing = [d for d in drivers if d not in model.idm_params]
     if missing:
         raise DriverstyleError(f"the model does not know the true IDM parameters of {', '.join(missing[:5])}")
     frames, collisions = [], 0
     with SumoSim(sc) as sim:
-        for driver_id, k, ep_seed, _, spec in _episodes(model, drivers, sc, episodes=episodes, duration=duration, seed=seed):
+        for driver_id, k, ep_seed, _, spec in rollout_episodes(model, drivers, sc, episodes=episodes, duration=duration, seed=seed):
             rows = run_episode(sim, spec)
             collisions += int(rows["collision"].any())
             frames.append(_label(rows, {"ego": driver_id}, model, k, sc.name, ep_seed).drop(columns="vehicle"))

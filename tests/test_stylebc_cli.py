@@ -79,3 +79,20 @@ def test_identify_json(trained, capsys):
     for r in rows:
         assert r["driver_id"] in known and r["top"][0] == r["driver_id"] and set(r["top"]) == known
         assert r["style"] == r["driver_id"].rsplit("_", 1)[0]
+
+
+def test_crosscheck_writes_both_simulators_figures(trained, capsys):
+    folder, _, model = trained
+    out = folder / "cc"
+    assert main(["crosscheck", str(model), "--driver", "conservative_00", "--episodes", "1", "--duration", "3",
+                 "--out", str(out), "--quiet"]) == 0
+    (row,) = json.loads((out / "crosscheck.json").read_text())
+    assert row["driver_id"] == "conservative_00" and row["style"] == "conservative"
+    for sim in ("sumo", "highway_env"):
+        assert {"group", "episodes", "avg_speed", "mean_gap", "total_distance", "collisions"} <= set(row[sim])
+    # Same policy, same leader, same integration: the two followers agree to well under a metre.
+    assert row["replay_gap_rmse"] < 0.5 and row["expert_replay_gap_rmse"] < 0.5
+    assert abs(row["sumo"]["avg_speed"] / row["highway_env"]["avg_speed"] - 1) < 0.03
+    capsys.readouterr()
+    assert main(["crosscheck", str(model), "--driver", "nobody", "--out", str(folder / "cc2")]) == 2
+    assert "'nobody'" in capsys.readouterr().err
