@@ -112,11 +112,14 @@ def main() -> None:
     fit, held = demos[ep_number < 4], demos[ep_number == 4]
     config = TrainConfig(seed=0) if args.epochs is None else TrainConfig(seed=0, epochs=args.epochs)
 
-    models, times = {}, {}
-    for algo in ("stylebc", "bc"):
-        t0 = time.perf_counter()
-        models[algo] = train(fit, algo=algo, config=config, progress=False)
-        times[algo] = time.perf_counter() - t0
+    models, runs = {}, {"stylebc": [], "bc": []}
+    for repeat in range(3):  # alternating, medians: the machine's load moves
+        for algo in ("stylebc", "bc"):
+            t0 = time.perf_counter()
+            model = train(fit, algo=algo, config=config, progress=False)
+            runs[algo].append(time.perf_counter() - t0)
+            models.setdefault(algo, model)
+    times = {algo: float(np.median(r)) for algo, r in runs.items()}
     drivers = models["stylebc"].driver_ids
     expert = drive_experts(models["stylebc"], drivers, episodes=n_roll, seed=1000)
     print(f"demonstrations: {demos['episode_id'].nunique()} episodes, {len(fit)} rows to train, {len(held)} held out; "
@@ -145,7 +148,7 @@ def main() -> None:
         shares = ", ".join(f"{s} {v:.0%}" for s, v in r["styles"].items())
         print(f"\n{algo}: styles reproduced {n_styles}/3 ({shares}); driver identity {r['identity']:.0%}; "
               f"collisions {r['collisions']} in {r['rollouts']} rollouts; held-out open-loop accel RMSE {r['rmse']:.4f} m/s²; "
-              f"training {times[algo]:.1f} s ({len(fit) * config.epochs / times[algo]:.0f} rows/s)")
+              f"training {times[algo]:.1f} s, median of 3 ({len(fit) * config.epochs / times[algo]:.0f} rows/s)")
     print(f"\nopen-loop RMSE ratio Style BC / BC: {results['stylebc']['rmse'] / results['bc']['rmse']:.2f} (target <= 0.6)")
     print(f"training throughput ratio Style BC / BC: {times['bc'] / times['stylebc']:.2f} (target >= 0.5)")
 

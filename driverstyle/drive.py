@@ -17,6 +17,7 @@ import torch
 from tqdm.auto import tqdm
 
 from driverstyle.generate import episode_seed
+from driverstyle.learn.model import NumpyPolicy
 from driverstyle.learn.observation import features_from_arrays
 from driverstyle.scenario import DEFAULT_SCENARIO, EpisodeSpec, load_scenario
 from driverstyle.sim.base import FollowerState, run_episode
@@ -41,6 +42,9 @@ class PolicyController:
         self.rng = rng
         self.history = int(model.config.history)
         self._past: deque[FollowerState] = deque(maxlen=self.history + 1)
+        # The mean action runs in numpy with the weights copied once (torch's per-call
+        # overhead dominates a forward over a few dozen rows); sampling goes through torch.
+        self._mean_action = None if sample else NumpyPolicy(model, None if model.algo == "bc" else self.driver_index)
 
     def __call__(self, state: FollowerState) -> np.ndarray:
         if not self._past:
@@ -56,6 +60,8 @@ class PolicyController:
         else:
             speed, gap, leader = state.speed, state.gap, state.leader_speed
         features = features_from_arrays(np.nan_to_num(speed), gap, leader)
+        if self._mean_action is not None:
+            return self._mean_action(features)
         # A forward pass over a few dozen rows is far faster on one thread: several threads
         # spin-wait for each other every step, and much worse when the cores are busy.
         threads = torch.get_num_threads()

@@ -3,18 +3,22 @@
 Every minibatch of rows makes one Algorithm-1 step (:meth:`StyleBCTrainer.step`):
 
 1. Eq. 4: θ_target, ω_target by the target policy's Gaussian NLL on accel (its own Adam);
-2. Eq. 2–3: the batch's rows of C (SparseAdam) and ω_style (Adam) by the style policy's NLL,
+2. Eq. 2–3: the batch's rows of C (AdaGrad) and ω_style (Adam) by the style policy's NLL,
    θ_style getting no gradient;
 3. Eq. 5: θ_style ← k·θ_style + (1−k)·θ_target.
 
-With driver ids, C has one row per driver. With ``n_styles = N`` each episode takes the row of
-Eq. 6 (highest likelihood), re-selected for all episodes at the start of every epoch. So that the
-N vectors do not collapse onto one, the first ``warmup_epochs`` give every episode its own vector
-(the paper's N = number of episodes) and k-means groups those into the N starting vectors.
+With driver ids, C has one row per driver. With ``n_styles = N`` the driver ids are withheld and
+each episode takes the row of Eq. 6 (highest likelihood), re-selected for all episodes at the
+start of every epoch. Hard re-selection keeps whatever grouping it starts from, so the start
+matters: the first ``warmup_epochs`` give every episode its own vector (the paper's N = number
+of episodes), then the N of those vectors that together explain all episodes best become C.
+Styles are told apart where drivers meet the same situations; episodes of one style in
+situations no other episode shares (say, only free road) may be grouped by situation instead.
 """
 
 from __future__ import annotations
 
+import math
 from contextlib import contextmanager
 from dataclasses import dataclass
 
@@ -24,11 +28,11 @@ import torch
 from torch import nn
 from tqdm.auto import tqdm
 
-from driverstyle.learn.model import ALGOS, StyleBCModel, StyleBCNet, TrainConfig, gaussian_nll, style_errors
+from driverstyle.learn.model import ALGOS, StyleBCModel, StyleBCNet, TrainConfig, beta_nll, style_errors
 from driverstyle.learn.observation import episode_codes, features_from_table, n_features
 from driverstyle.types import IDM_COLUMNS, DriverstyleError
 
-__all__ = ["TrainConfig", "TrainingData", "StyleBCTrainer", "train", "assign_episodes", "accel_rmse_per_driver"]
+__all__ = ["StyleBCTrainer", "TrainConfig", "TrainingData", "accel_rmse_per_driver", "assign_episodes", "train"]
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
@@ -81,11 +85,25 @@ class StyleBCTrainer:
             self.set_style_table(net.style_table.weight.detach())
 
     def set_style_table(self, vectors: torch.Tensor) -> None:
-        """Set C (and restart its optimiser), e.g. warm-up vectors → N k-means centroids."""
+        """Set C and restart its optimiser (after warm-up: the N chosen vectors)."""
         self.net.style_table = nn.Embedding.from_pretrained(vectors.clone(), freeze=False)
         # AdaGrad has no momentum: a row of C that no row of the batch uses gets a zero gradient
         # and stays exactly where it is (Eq. 2 updates only the batch's c), at dense-update cost.
         self.table_opt = torch.optim.Adagrad(self.net.style_table.parameters(), lr=self.config.style_lr, fused=True)
+
+    def set_learning_rate(self, lr: float) -> None:
+        """Learning rate of the networks' Adam optimisers (the style vectors keep AdaGrad's own decay)."""
+        for opt in (self.target_opt, getattr(self, "style_opt", None)):
+            for group in [] if opt is None else opt.param_groups:
+                group["lr"] = lr
+
+    def restart_style(self, n_rows: int) -> None:
+        """Fresh ω_style and a fresh random C of ``n_rows`` vectors, with fresh optimisers (θ_style is kept)."""
+        for layer in self.net.style.policy:
+            if isinstance(layer, nn.Linear):
+                layer.reset_parameters()
+        self.style_opt = torch.optim.Adam(self.net.style.policy.parameters(), lr=self.config.lr, fused=True)
+        self.set_style_table(torch.randn(n_rows, self.config.style_dim, device=self.obs.device) * self.config.style_init_std)
 
     def step(self, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """One Algorithm-1 step on rows ``idx``; returns the (target, style) losses, detached."""
@@ -93,7 +111,7 @@ class StyleBCTrainer:
         # Eq. 4: the target policy sees the state only.
         mean, log_std = self.net.target(obs)
         if self.net.style is None:
-            loss = gaussian_nll(mean, log_std, act).mean()
+            loss = beta_nll(mean, log_std, act, self.config.nll_beta).mean()
             self.target_opt.zero_grad(set_to_none=False)
             loss.backward()
             self.target_opt.step()
@@ -101,7 +119,7 @@ class StyleBCTrainer:
         # Eq. 2–3: the style policy's gradient reaches c and ω_style only (θ_style has
         # requires_grad off). One NLL evaluation serves both policies, stacked.
         style_mean, style_log_std = self.net.style(obs, self.net.style_table(self.style_rows[idx]))
-        losses = gaussian_nll(torch.stack([mean, style_mean]), torch.stack([log_std, style_log_std]), act).mean(dim=1)
+        losses = beta_nll(torch.stack([mean, style_mean]), torch.stack([log_std, style_log_std]), act, self.config.nll_beta).mean(dim=1)
         optimisers = (self.target_opt, self.style_opt, self.table_opt)
         for opt in optimisers:
             opt.zero_grad(set_to_none=False)
@@ -149,55 +167,62 @@ def assign_episodes(errors: torch.Tensor) -> torch.Tensor:
     return rows
 
 
-def split_style(net: StyleBCNet, obs: torch.Tensor, act: torch.Tensor, codes: torch.Tensor, episode_rows: torch.Tensor, n_active: int, step: float) -> torch.Tensor:
-    """Bring row ``n_active`` of C into use by splitting the row whose episodes disagree most.
+def group_episodes(net: StyleBCNet, obs: torch.Tensor, act: torch.Tensor, codes: torch.Tensor, n_styles: int, rng: np.random.Generator, *, max_probes: int = 128) -> torch.Tensor:
+    """Starting style row (0..N-1) of every episode, from the per-episode vectors of the warm-up.
 
-    Each episode's mean NLL gradient with respect to its style vector says where it would move
-    c. In the row where those gradients spread most, the principal direction u of the spread
-    divides the episodes in two: one half keeps c + step·u, the other takes c − step·u in the
-    new row (the splitting initialisation of vector quantisation). Returns the new episode rows.
+    Every episode is scored under (up to ``max_probes``) episode vectors by Eq. 6's criterion,
+    as its regret over its best probe relative to its median regret, so that every episode
+    counts alike whatever its noise. The N probes that leave the least total regret when each
+    episode takes its best of them (k-medoids) stand for the styles; each episode joins its best.
     """
-    table = net.style_table.weight
-    c = table.detach()[episode_rows[codes]].requires_grad_()
-    with torch.no_grad():
-        features = net.style.shared(obs)
-    mean, log_std = net.style.styled(features, c)
-    (grad,) = torch.autograd.grad(gaussian_nll(mean, log_std, act).sum(), c)
-    n_episodes = len(episode_rows)
-    counts = torch.bincount(codes, minlength=n_episodes).clamp(min=1)[:, None]
-    grads = torch.zeros(n_episodes, table.shape[1], device=grad.device).index_add_(0, codes, grad) / counts
+    vectors = net.style_table.weight.detach()
+    n_episodes = len(vectors)  # one warm-up vector per episode
+    probes = torch.as_tensor(np.sort(rng.permutation(n_episodes)[:max_probes]), device=vectors.device)
+    errors = style_errors(net.style, vectors[probes], obs, act, codes, n_episodes).cpu().numpy().astype(np.float64)
+    regret = errors - errors.min(axis=1, keepdims=True)
+    regret /= np.maximum(np.median(regret, axis=1, keepdims=True), 1e-12)
+    medoids = k_medoids(regret, n_styles)
+    return assign_episodes(torch.as_tensor(regret[:, medoids])).to(vectors.device)
 
-    best = None
-    for row in range(n_active):
-        members = episode_rows == row
-        if members.sum() < 2:
-            continue
-        centred = grads[members] - grads[members].mean(dim=0)
-        _, spread, directions = torch.linalg.svd(centred, full_matrices=False)
-        if best is None or spread[0] > best[0]:
-            best = (spread[0], row, directions[0], members)
-    if best is None:  # every active row holds one episode: nothing to split
-        return episode_rows
-    _, row, u, members = best
-    projection = grads @ u
-    # Episodes whose NLL rises fastest along u want c moved against u: they go to the new row.
-    moves = members & (projection > projection[members].mean())
-    with torch.no_grad():
-        table[n_active] = table[row] - step * u
-        table[row] += step * u
-    return torch.where(moves, n_active, episode_rows)
+
+def k_medoids(cost: np.ndarray, k: int, *, sweeps: int = 10) -> np.ndarray:
+    """k columns of ``cost`` (E×P) minimising Σ_e min over the chosen columns: greedy, then swaps."""
+    total = lambda columns: cost[:, columns].min(axis=1).sum()  # noqa: E731
+    chosen: list[int] = []
+    best = np.full(cost.shape[0], np.inf)
+    for _ in range(k):
+        totals = np.minimum(best[:, None], cost).sum(axis=0)
+        totals[chosen] = np.inf
+        chosen.append(int(totals.argmin()))
+        best = np.minimum(best, cost[:, chosen[-1]])
+    current = total(chosen)
+    for _ in range(sweeps):
+        improved = False
+        for slot in range(k):
+            for column in sorted(set(range(cost.shape[1])) - set(chosen)):
+                trial = chosen[:slot] + [column] + chosen[slot + 1 :]
+                if (value := total(trial)) < current:
+                    chosen, current, improved = trial, value, True
+        if not improved:
+            break
+    return np.asarray(chosen)
 
 
 @contextmanager
 def _seeded(seed: int):
     """Seed torch's global generator (restored afterwards) and ask for deterministic kernels."""
     previous = (torch.are_deterministic_algorithms_enabled(), torch.is_deterministic_algorithms_warn_only_enabled())
+    threads = torch.get_num_threads()
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         torch.use_deterministic_algorithms(True)
+        # Minibatches of a few hundred rows through 128-wide layers: one thread is as fast as
+        # two on an idle machine and tens of times faster on a busy one (threads spin-wait).
+        torch.set_num_threads(1)
         try:
             yield
         finally:
+            torch.set_num_threads(threads)
             torch.use_deterministic_algorithms(previous[0], warn_only=previous[1])
 
 
@@ -205,7 +230,8 @@ def train(table: pd.DataFrame, *, algo: str = "stylebc", n_styles: int | None = 
     """Learn a Style BC (or, with ``algo="bc"``, a plain BC) policy from a validated trajectory table.
 
     With ``n_styles`` the driver ids are withheld from learning: N style vectors are shared by
-    the episodes, each taking the one of Eq. 6. ``progress`` shows a bar with the epoch's loss.
+    the episodes, each taking the one of Eq. 6; of ``config.restarts`` runs, the one that explains
+    the episodes best is kept. ``progress`` shows a bar with the epoch's loss.
     """
     config = config if config is not None else TrainConfig()
     if algo not in ALGOS:
@@ -213,20 +239,39 @@ def train(table: pd.DataFrame, *, algo: str = "stylebc", n_styles: int | None = 
     if n_styles is not None and (algo != "stylebc" or isinstance(n_styles, bool) or not isinstance(n_styles, int) or n_styles < 1):
         raise DriverstyleError(f"n_styles={n_styles!r}: give a positive number of styles, and only with algo 'stylebc'")
     data = TrainingData.from_table(table, history=config.history)
+    # Eq. 6's re-selection is a local search: independent runs, keep the most likely grouping.
+    runs = config.restarts if n_styles is not None and n_styles < len(data.episode_keys) else 1
+    fits = [_fit(data, algo=algo, n_styles=n_styles, config=config, seed=config.seed + run, progress=progress) for run in range(runs)]
+    net, episode_rows, objective = min(fits, key=lambda fit: fit[2])
+    unsupervised = n_styles is not None
+    return StyleBCModel(
+        algo=algo,
+        config=config,
+        net=net,
+        driver_ids=data.driver_ids,
+        driver_rows=_driver_rows(data, episode_rows, n_styles) if unsupervised else np.arange(len(data.driver_ids), dtype=np.int64),
+        driver_styles=_driver_styles(table, data.driver_ids),
+        dt=_time_step(table),
+        idm_params=_idm_params(table),
+        episode_rows={(d, e): int(r) for d, e, r in zip(data.episode_keys["driver_id"], data.episode_keys["episode_id"], episode_rows)} if unsupervised else {},
+    )
+
+
+def _fit(data: TrainingData, *, algo: str, n_styles: int | None, config: TrainConfig, seed: int, progress: bool) -> tuple[StyleBCNet, np.ndarray, float]:
+    """One training run: the net (on the CPU), each episode's row of C, and (n_styles) the mean
+    over episodes of Eq. 6's lowest NLL, normalised units (0 otherwise)."""
     n_episodes = len(data.episode_keys)
     device = torch.device(config.device)
-
-    with _seeded(config.seed):
-        # Rows of C: one per driver; with n_styles, N shared by the episodes (Eq. 6), all starting
-        # on row 0 (the other rows come into use by splitting during warm-up), or, with no more
-        # episodes than styles, one per episode for good (the paper's N = number of episodes).
-        unsupervised = n_styles is not None
-        reselect = unsupervised and n_styles < n_episodes
-        if not unsupervised:
+    with _seeded(seed):
+        # Rows of C: one per driver. With n_styles: one per episode during warm-up (the paper's
+        # N = number of episodes), then N shared by Eq. 6; with no more episodes than styles,
+        # one per episode for good.
+        reselect = n_styles is not None and n_styles < n_episodes
+        warmup = config.warmup_epochs if reselect else 0
+        if n_styles is None:
             table_size, episode_rows = len(data.driver_ids), torch.as_tensor(data.episode_driver)
         else:
-            table_size, episode_rows = n_styles, (torch.zeros(n_episodes, dtype=torch.int64) if reselect else torch.arange(n_episodes))
-        n_active = 1 if reselect else table_size
+            table_size, episode_rows = (n_episodes if reselect else n_styles), torch.arange(n_episodes)
 
         net = StyleBCNet(n_features=n_features(config.history), n_styles=table_size, config=config, with_style=algo == "stylebc")
         net.set_normalisation(data.obs, data.act)
@@ -234,50 +279,41 @@ def train(table: pd.DataFrame, *, algo: str = "stylebc", n_styles: int | None = 
         obs = net.normalise_obs(torch.as_tensor(data.obs, device=device))
         act = (torch.as_tensor(data.act, device=device) - net.act_mean) / net.act_std
         codes = torch.as_tensor(data.episode_codes, device=device)
+        episode_rows = episode_rows.to(device)
         trainer = StyleBCTrainer(
             net=net,
             obs=obs,
             act=act,
-            style_rows=episode_rows.to(device)[codes] if algo == "stylebc" else None,
+            style_rows=episode_rows[codes] if algo == "stylebc" else None,
             config=config,
-            generator=torch.Generator().manual_seed(config.seed),
+            generator=torch.Generator().manual_seed(seed),
         )
 
+        errors = lambda: style_errors(net.style, net.style_table.weight, obs, act, codes, n_episodes)  # noqa: E731
         bar = tqdm(range(config.epochs), desc=f"train {algo}", unit="epoch", disable=not progress)
         for epoch in bar:
-            if reselect:
-                # Warm-up: one more row of C every warmup_epochs / N epochs. The episodes a split
-                # hands to a new row stay there for an epoch, so the net learns to tell the two apart.
-                split = n_active < n_styles and epoch >= n_active * config.warmup_epochs / n_styles
-                while n_active < n_styles and epoch >= n_active * config.warmup_epochs / n_styles:
-                    episode_rows = split_style(net, obs, act, codes, episode_rows, n_active, config.style_init_std)
-                    n_active += 1
-                if not split:
-                    episode_rows = assign_episodes(style_errors(net, obs, act, codes, n_episodes)[:, :n_active])
+            if reselect and epoch == warmup:
+                episode_rows = group_episodes(net, obs, act, codes, n_styles, np.random.default_rng(seed))
+                # The style policy learns the N groups afresh rather than from the per-episode vectors.
+                trainer.restart_style(n_styles)
+            elif reselect and epoch > warmup and (epoch - warmup) % config.reselect_epochs == 0:
+                episode_rows = assign_episodes(errors())  # Eq. 6, every episode at once
+            if reselect and epoch >= warmup:
                 trainer.style_rows = episode_rows[codes]
+            # Cosine decay: the noise of the last steps would otherwise decide the final model.
+            trainer.set_learning_rate(config.lr * 0.5 * (1.0 + math.cos(math.pi * epoch / config.epochs)))
             target_loss, style_loss = trainer.epoch()
             bar.set_postfix({"bc_nll": f"{target_loss:.3f}"} | ({} if style_loss is None else {"style_nll": f"{style_loss:.3f}"}))
+        objective = 0.0
         if reselect:
-            episode_rows = assign_episodes(style_errors(net, obs, act, codes, n_episodes)[:, :n_active])
-
-    net.to("cpu").eval()
-    return StyleBCModel(
-        algo=algo,
-        config=config,
-        net=net,
-        driver_ids=data.driver_ids,
-        driver_rows=_driver_rows(data, episode_rows.cpu().numpy(), net.style_table.num_embeddings if net.style_table is not None else 1, unsupervised),
-        driver_styles=_driver_styles(table, data.driver_ids),
-        dt=_time_step(table),
-        idm_params=_idm_params(table),
-        episode_rows={(d, e): int(r) for d, e, r in zip(data.episode_keys["driver_id"], data.episode_keys["episode_id"], episode_rows.cpu().numpy())} if unsupervised else {},
-    )
+            final = errors()
+            episode_rows = assign_episodes(final)
+            objective = float(final.gather(1, episode_rows[:, None]).mean())
+    return net.to("cpu").eval(), episode_rows.cpu().numpy(), objective
 
 
-def _driver_rows(data: TrainingData, episode_rows: np.ndarray, n_styles: int, unsupervised: bool) -> np.ndarray:
-    """Row of C per driver: its own, or (n_styles) the row most of its episodes chose."""
-    if not unsupervised:
-        return np.arange(len(data.driver_ids), dtype=np.int64)
+def _driver_rows(data: TrainingData, episode_rows: np.ndarray, n_styles: int) -> np.ndarray:
+    """Row of C per driver when driver ids were withheld: the row most of its episodes chose."""
     votes = np.zeros((len(data.driver_ids), n_styles), dtype=np.int64)
     np.add.at(votes, (data.episode_driver, episode_rows), 1)
     return votes.argmax(axis=1).astype(np.int64)
