@@ -96,3 +96,35 @@ def test_crosscheck_writes_both_simulators_figures(trained, capsys):
     capsys.readouterr()
     assert main(["crosscheck", str(model), "--driver", "nobody", "--out", str(folder / "cc2")]) == 2
     assert "'nobody'" in capsys.readouterr().err
+
+
+def test_same_seed_same_model_bitwise_and_same_rollouts(trained, tmp_path):
+    import torch
+
+    folder, demos, model = trained
+    again = tmp_path / "again.pt"
+    assert main(["train", str(demos), "--out", str(again), "--epochs", "3", "--quiet"]) == 0
+    a = torch.load(model, weights_only=True)
+    b = torch.load(again, weights_only=True)
+
+    def tensors(payload, prefix=""):
+        for key, value in sorted(payload.items()):
+            if isinstance(value, dict):
+                yield from tensors(value, f"{prefix}{key}.")
+            elif isinstance(value, torch.Tensor):
+                yield f"{prefix}{key}", value
+
+    ta, tb = dict(tensors(a)), dict(tensors(b))
+    assert ta.keys() == tb.keys() and len(ta) > 5
+    assert all(torch.equal(ta[k], tb[k]) for k in ta)
+    other = tmp_path / "other.pt"
+    assert main(["train", str(demos), "--out", str(other), "--epochs", "3", "--seed", "1", "--quiet"]) == 0
+    tc = dict(tensors(torch.load(other, weights_only=True)))
+    assert not all(torch.equal(ta[k], tc[k]) for k in ta)
+
+    runs = []
+    for name in ("r1.parquet", "r2.parquet"):
+        assert main(["drive", str(model), "--all", "--episodes", "1", "--duration", "3", "--seed", "4",
+                     "--out", str(tmp_path / name), "--quiet"]) == 0
+        runs.append(pd.read_parquet(tmp_path / name))
+    pd.testing.assert_frame_equal(runs[0], runs[1])
