@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
@@ -22,6 +21,7 @@ import torch
 from torch import nn
 
 from driverstyle.learn.observation import FEATURE_NAMES, episode_codes, features_from_table, n_features
+from driverstyle.table import atomic_write
 from driverstyle.types import DriverstyleError, ModelFileError, UnknownDriverError
 
 FORMAT_TAG = "driverstyle-model"
@@ -35,8 +35,9 @@ class TrainConfig:
     """Hyper-parameters of Style BC and BC. Defaults suit tables of a few to a few hundred drivers."""
 
     style_dim: int = 8  # d, length of a style vector c
-    # Wide shared layers and a narrow policy head: θ is the state representation the paper has
-    # the style policy borrow, and a light ω_style keeps a Style BC step cheap next to a BC step.
+    # Wide shared layers, a lighter policy head: θ is the state representation the paper has the
+    # style policy borrow (it gets no backward pass there), so a Style BC step stays cheap next to
+    # a BC step; a head narrower than 64 separates styles less reliably with n_styles.
     shared_sizes: tuple[int, ...] = (128, 128)  # widths of the shared layers θ (tanh), at least one
     policy_sizes: tuple[int, ...] = (64,)  # hidden widths of the policy layers ω, before the (mean, log_std) output
     k: float = 0.9  # Eq. 5: θ_style ← k·θ_style + (1−k)·θ_target each step; 0 copies, 1 freezes
@@ -54,7 +55,7 @@ class TrainConfig:
     history: int = 0  # previous rows of the episode in the observation
     log_std_min: float = -5.0  # clamp of the policy's log standard deviation, normalised accel units
     log_std_max: float = 2.0
-    seed: int = 0  # seeds initialisation, shuffling and k-means
+    seed: int = 0  # seeds initialisation, shuffling and the warm-up's probes
     device: str = "cpu"
 
     def __post_init__(self) -> None:
@@ -69,8 +70,6 @@ class TrainConfig:
             bad.append(f"lr={self.lr!r} style_lr={self.style_lr!r} style_init_std={self.style_init_std!r}")
         if not self.log_std_min < self.log_std_max:
             bad.append(f"log_std range [{self.log_std_min}, {self.log_std_max}]")
-        if self.warmup_epochs >= self.epochs:
-            bad.append(f"warmup_epochs={self.warmup_epochs} (must be below epochs={self.epochs})")
         if bad:
             raise DriverstyleError(f"invalid training configuration: {'; '.join(bad)}")
 
@@ -356,17 +355,7 @@ def save(model: StyleBCModel, path: str | os.PathLike) -> None:
         "dt": float(model.dt),
         "idm_params": {d: {k: float(v) for k, v in p.items()} for d, p in model.idm_params.items()},
     }
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(payload, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write(path, lambda tmp: torch.save(payload, tmp))
 
 
 class _Damaged(Exception):
@@ -400,7 +389,9 @@ def _model_from_payload(payload: dict) -> StyleBCModel:
     if algo not in ALGOS:
         raise _Damaged(f"unknown algo {algo!r}")
     config_values = _typed(payload, "config", dict)
-    config = TrainConfig.from_dict({f.name: config_values[f.name] for f in fields(TrainConfig)})
+    # Hyper-parameters added since the file was written take their defaults; a different
+    # architecture shows up below, as weights that do not fit.
+    config = TrainConfig.from_dict({f.name: config_values[f.name] for f in fields(TrainConfig) if f.name in config_values})
     n_in = _typed(payload, "n_features", int)
     if n_in != n_features(config.history):
         raise _Damaged(f"n_features={n_in} does not match history={config.history}")

@@ -8,12 +8,14 @@ Every minibatch of rows makes one Algorithm-1 step (:meth:`StyleBCTrainer.step`)
 3. Eq. 5: θ_style ← k·θ_style + (1−k)·θ_target.
 
 With driver ids, C has one row per driver. With ``n_styles = N`` the driver ids are withheld and
-each episode takes the row of Eq. 6 (highest likelihood), re-selected for all episodes at the
-start of every epoch. Hard re-selection keeps whatever grouping it starts from, so the start
-matters: the first ``warmup_epochs`` give every episode its own vector (the paper's N = number
-of episodes), then the N of those vectors that together explain all episodes best become C.
-Styles are told apart where drivers meet the same situations; episodes of one style in
-situations no other episode shares (say, only free road) may be grouped by situation instead.
+each episode takes the row of Eq. 6 (highest likelihood), re-selected for all episodes at once
+every ``reselect_epochs`` epochs. Hard re-selection is a local search that mostly keeps the
+grouping it starts from, so the start matters: the first ``warmup_epochs`` give every episode its
+own vector (the paper's N = number of episodes); the N of those that together explain all
+episodes best (k-medoids on Eq. 6's errors) seed the grouping, which the style policy then learns
+afresh; of ``restarts`` such runs the most likely is kept. Styles are told apart where drivers
+meet the same situations: episodes of one style in situations no other episode shares (say,
+only free road) may be grouped by situation instead.
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from driverstyle.learn.model import ALGOS, StyleBCModel, StyleBCNet, TrainConfig, beta_nll, style_errors
-from driverstyle.learn.observation import episode_codes, features_from_table, n_features
+from driverstyle.learn.observation import episode_codes, features_from_table
 from driverstyle.types import IDM_COLUMNS, DriverstyleError
 
 __all__ = ["StyleBCTrainer", "TrainConfig", "TrainingData", "accel_rmse_per_driver", "assign_episodes", "train"]
@@ -71,10 +73,11 @@ class TrainingData:
 class StyleBCTrainer:
     """Algorithm 1, steps 3–5, on minibatches of rows held as full tensors on the device."""
 
-    def __init__(self, *, net: StyleBCNet, obs: torch.Tensor, act: torch.Tensor, style_rows: torch.Tensor | None, config: TrainConfig, generator: torch.Generator):
+    def __init__(self, *, net: StyleBCNet, obs: torch.Tensor, act: torch.Tensor, codes: torch.Tensor, style_rows: torch.Tensor | None, config: TrainConfig, generator: torch.Generator):
         self.net = net
         self.obs = obs  # normalised, (n, n_features)
         self.act = act  # normalised, (n,)
+        self.codes = codes  # episode of each row, (n,)
         self.style_rows = style_rows  # row of C per training row; None for bc
         self.config = config
         self.generator = generator  # shuffles the rows each epoch
@@ -83,6 +86,27 @@ class StyleBCTrainer:
         if net.style is not None:
             self.style_opt = torch.optim.Adam(net.style.policy.parameters(), lr=config.lr, fused=True)
             self.set_style_table(net.style_table.weight.detach())
+
+    @classmethod
+    def from_data(cls, data: TrainingData, *, config: TrainConfig, with_style: bool, n_rows: int, episode_rows: torch.Tensor, seed: int) -> "StyleBCTrainer":
+        """A fresh net (from torch's global generator) normalised on ``data``, and its trainer.
+
+        C gets ``n_rows`` vectors; ``episode_rows[e]`` is the row of episode e.
+        """
+        device = torch.device(config.device)
+        net = StyleBCNet(n_features=data.obs.shape[1], n_styles=n_rows, config=config, with_style=with_style)
+        net.set_normalisation(data.obs, data.act)
+        net.to(device)
+        codes = torch.as_tensor(data.episode_codes, device=device)
+        return cls(
+            net=net,
+            obs=net.normalise_obs(torch.as_tensor(data.obs, device=device)),
+            act=(torch.as_tensor(data.act, device=device) - net.act_mean) / net.act_std,
+            codes=codes,
+            style_rows=episode_rows.to(device)[codes] if with_style else None,
+            config=config,
+            generator=torch.Generator().manual_seed(seed),
+        )
 
     def set_style_table(self, vectors: torch.Tensor) -> None:
         """Set C and restart its optimiser (after warm-up: the N chosen vectors)."""
@@ -177,7 +201,7 @@ def group_episodes(net: StyleBCNet, obs: torch.Tensor, act: torch.Tensor, codes:
     """
     vectors = net.style_table.weight.detach()
     n_episodes = len(vectors)  # one warm-up vector per episode
-    probes = torch.as_tensor(np.sort(rng.permutation(n_episodes)[:max_probes]), device=vectors.device)
+    probes = torch.as_tensor(np.sort(rng.permutation(n_episodes)[: max(max_probes, n_styles)]), device=vectors.device)
     errors = style_errors(net.style, vectors[probes], obs, act, codes, n_episodes).cpu().numpy().astype(np.float64)
     regret = errors - errors.min(axis=1, keepdims=True)
     regret /= np.maximum(np.median(regret, axis=1, keepdims=True), 1e-12)
@@ -187,22 +211,24 @@ def group_episodes(net: StyleBCNet, obs: torch.Tensor, act: torch.Tensor, codes:
 
 def k_medoids(cost: np.ndarray, k: int, *, sweeps: int = 10) -> np.ndarray:
     """k columns of ``cost`` (E×P) minimising Σ_e min over the chosen columns: greedy, then swaps."""
-    total = lambda columns: cost[:, columns].min(axis=1).sum()  # noqa: E731
+
+    def totals_with(others: list[int]) -> np.ndarray:  # the objective for each column added to others
+        floor = cost[:, others].min(axis=1) if others else np.full(len(cost), np.inf)
+        totals = np.minimum(floor[:, None], cost).sum(axis=0)
+        totals[others] = np.inf
+        return totals
+
     chosen: list[int] = []
-    best = np.full(cost.shape[0], np.inf)
     for _ in range(k):
-        totals = np.minimum(best[:, None], cost).sum(axis=0)
-        totals[chosen] = np.inf
-        chosen.append(int(totals.argmin()))
-        best = np.minimum(best, cost[:, chosen[-1]])
-    current = total(chosen)
+        chosen.append(int(totals_with(chosen).argmin()))
+    current = cost[:, chosen].min(axis=1).sum()
     for _ in range(sweeps):
         improved = False
         for slot in range(k):
-            for column in sorted(set(range(cost.shape[1])) - set(chosen)):
-                trial = chosen[:slot] + [column] + chosen[slot + 1 :]
-                if (value := total(trial)) < current:
-                    chosen, current, improved = trial, value, True
+            totals = totals_with(chosen[:slot] + chosen[slot + 1 :])
+            column = int(totals.argmin())
+            if totals[column] < current:
+                chosen[slot], current, improved = column, totals[column], True
         if not improved:
             break
     return np.asarray(chosen)
@@ -238,10 +264,15 @@ def train(table: pd.DataFrame, *, algo: str = "stylebc", n_styles: int | None = 
         raise DriverstyleError(f"unknown algorithm {algo!r}; choose one of: {', '.join(ALGOS)}")
     if n_styles is not None and (algo != "stylebc" or isinstance(n_styles, bool) or not isinstance(n_styles, int) or n_styles < 1):
         raise DriverstyleError(f"n_styles={n_styles!r}: give a positive number of styles, and only with algo 'stylebc'")
+    if n_styles is not None and config.warmup_epochs >= config.epochs:
+        raise DriverstyleError(f"n_styles needs warmup_epochs ({config.warmup_epochs}) below epochs ({config.epochs})")
     data = TrainingData.from_table(table, history=config.history)
     # Eq. 6's re-selection is a local search: independent runs, keep the most likely grouping.
     runs = config.restarts if n_styles is not None and n_styles < len(data.episode_keys) else 1
-    fits = [_fit(data, algo=algo, n_styles=n_styles, config=config, seed=config.seed + run, progress=progress) for run in range(runs)]
+    fits = [
+        _fit(data, algo=algo, n_styles=n_styles, config=config, seed=config.seed + run, progress=progress, label=f"train {algo}" + (f" {run + 1}/{runs}" if runs > 1 else ""))
+        for run in range(runs)
+    ]
     net, episode_rows, objective = min(fits, key=lambda fit: fit[2])
     unsupervised = n_styles is not None
     return StyleBCModel(
@@ -257,11 +288,10 @@ def train(table: pd.DataFrame, *, algo: str = "stylebc", n_styles: int | None = 
     )
 
 
-def _fit(data: TrainingData, *, algo: str, n_styles: int | None, config: TrainConfig, seed: int, progress: bool) -> tuple[StyleBCNet, np.ndarray, float]:
+def _fit(data: TrainingData, *, algo: str, n_styles: int | None, config: TrainConfig, seed: int, progress: bool, label: str) -> tuple[StyleBCNet, np.ndarray, float]:
     """One training run: the net (on the CPU), each episode's row of C, and (n_styles) the mean
     over episodes of Eq. 6's lowest NLL, normalised units (0 otherwise)."""
     n_episodes = len(data.episode_keys)
-    device = torch.device(config.device)
     with _seeded(seed):
         # Rows of C: one per driver. With n_styles: one per episode during warm-up (the paper's
         # N = number of episodes), then N shared by Eq. 6; with no more episodes than styles,
@@ -273,24 +303,12 @@ def _fit(data: TrainingData, *, algo: str, n_styles: int | None, config: TrainCo
         else:
             table_size, episode_rows = (n_episodes if reselect else n_styles), torch.arange(n_episodes)
 
-        net = StyleBCNet(n_features=n_features(config.history), n_styles=table_size, config=config, with_style=algo == "stylebc")
-        net.set_normalisation(data.obs, data.act)
-        net.to(device)
-        obs = net.normalise_obs(torch.as_tensor(data.obs, device=device))
-        act = (torch.as_tensor(data.act, device=device) - net.act_mean) / net.act_std
-        codes = torch.as_tensor(data.episode_codes, device=device)
-        episode_rows = episode_rows.to(device)
-        trainer = StyleBCTrainer(
-            net=net,
-            obs=obs,
-            act=act,
-            style_rows=episode_rows[codes] if algo == "stylebc" else None,
-            config=config,
-            generator=torch.Generator().manual_seed(seed),
-        )
+        trainer = StyleBCTrainer.from_data(data, config=config, with_style=algo == "stylebc", n_rows=table_size, episode_rows=episode_rows, seed=seed)
+        net, obs, act, codes = trainer.net, trainer.obs, trainer.act, trainer.codes
+        episode_rows = episode_rows.to(codes.device)
 
         errors = lambda: style_errors(net.style, net.style_table.weight, obs, act, codes, n_episodes)  # noqa: E731
-        bar = tqdm(range(config.epochs), desc=f"train {algo}", unit="epoch", disable=not progress)
+        bar = tqdm(range(config.epochs), desc=label, unit="epoch", disable=not progress)
         for epoch in bar:
             if reselect and epoch == warmup:
                 episode_rows = group_episodes(net, obs, act, codes, n_styles, np.random.default_rng(seed))
@@ -303,7 +321,7 @@ def _fit(data: TrainingData, *, algo: str, n_styles: int | None, config: TrainCo
             # Cosine decay: the noise of the last steps would otherwise decide the final model.
             trainer.set_learning_rate(config.lr * 0.5 * (1.0 + math.cos(math.pi * epoch / config.epochs)))
             target_loss, style_loss = trainer.epoch()
-            bar.set_postfix({"bc_nll": f"{target_loss:.3f}"} | ({} if style_loss is None else {"style_nll": f"{style_loss:.3f}"}))
+            bar.set_postfix({"loss": f"{target_loss:.3f}"} if style_loss is None else {"target_loss": f"{target_loss:.3f}", "style_loss": f"{style_loss:.3f}"})
         objective = 0.0
         if reselect:
             final = errors()
@@ -343,11 +361,10 @@ def _time_step(table: pd.DataFrame) -> float:
 
 
 def _idm_params(table: pd.DataFrame) -> dict[str, dict[str, float]]:
-    """Each driver's ``idm_*`` columns (first row), for drivers that have them all."""
-    columns = [c for c in IDM_COLUMNS if c in table.columns]
-    if not columns:
+    """Each driver's ``idm_*`` columns (its first values), when the table has them all."""
+    if not all(c in table.columns for c in IDM_COLUMNS):
         return {}
-    first = table.assign(driver_id=table["driver_id"].astype(str)).groupby("driver_id")[columns].first().dropna()
+    first = table.assign(driver_id=table["driver_id"].astype(str)).groupby("driver_id")[list(IDM_COLUMNS)].first().dropna()
     return {str(d): {c: float(v) for c, v in row.items()} for d, row in first.iterrows()}
 
 
