@@ -128,3 +128,18 @@ def test_same_seed_same_model_bitwise_and_same_rollouts(trained, tmp_path):
                      "--out", str(tmp_path / name), "--quiet"]) == 0
         runs.append(pd.read_parquet(tmp_path / name))
     pd.testing.assert_frame_equal(runs[0], runs[1])
+
+
+def test_a_model_whose_dt_cannot_be_matched_is_refused(trained, capsys, tmp_path):
+    _, demos, _ = trained
+    coarse = pd.read_parquet(demos)
+    coarse = coarse[(coarse["t"] * 10).round().astype(int) % 2 == 0]  # every other row: dt 0.2 s
+    table = tmp_path / "coarse.parquet"
+    coarse.to_parquet(table)
+    model = tmp_path / "coarse.pt"
+    assert main(["train", str(table), "--out", str(model), "--epochs", "2", "--quiet"]) == 0
+    capsys.readouterr()
+    assert main(["crosscheck", str(model), "--out", str(tmp_path / "cc")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "0.2" in err[0] and "0.1" in err[0]
+    assert main(["drive", str(model), "--all", "--out", str(tmp_path / "r.parquet")]) == 2
