@@ -72,6 +72,8 @@ def _cmd_train(args) -> int:
         raise _bad_path(out)
     table = read_table(args.table)
     overrides = {k: getattr(args, k) for k in ("style_dim", "k", "lr", "style_lr", "epochs", "batch_size", "history", "seed")}
+    overrides["shared_sizes"] = tuple(args.shared_sizes)
+    overrides["policy_sizes"] = tuple(args.policy_sizes)
     # Eq. 6 warm-up epochs only matter with --styles; keep them below a short --epochs.
     overrides["warmup_epochs"] = max(0, min(TrainConfig().warmup_epochs, args.epochs - 1))
     config = replace(TrainConfig(), **overrides)
@@ -227,6 +229,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--styles", type=int, default=None, metavar="N",
                    help="N style vectors chosen per episode by Eq. 6, instead of one per driver id")
     p.add_argument("--style-dim", type=int, default=defaults.style_dim, help="d, length of a style vector")
+    p.add_argument("--shared-sizes", type=int, nargs="+", default=list(defaults.shared_sizes), metavar="W",
+                   help="widths of the shared layers θ")
+    p.add_argument("--policy-sizes", type=int, nargs="+", default=list(defaults.policy_sizes), metavar="W",
+                   help="hidden widths of the policy layers ω")
     p.add_argument("--k", type=float, default=defaults.k, help="Eq. 5 soft update: θ_style ← k·θ_style + (1−k)·θ_target")
     p.add_argument("--lr", type=float, default=defaults.lr, help="learning rate of the networks")
     p.add_argument("--style-lr", type=float, default=defaults.style_lr, help="learning rate of the style vectors")
