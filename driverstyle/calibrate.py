@@ -110,8 +110,12 @@ def _fit(job: tuple) -> tuple[str, np.ndarray, float, int]:
     names = FITTED + (("delta",) if fit_delta else ())
     bounds = [BOUNDS[n] for n in names]
 
+    evaluated = 0  # candidates replayed (SciPy's nfev counts calls when vectorised)
+
     def objective(x: np.ndarray) -> np.ndarray:
+        nonlocal evaluated
         x = np.atleast_2d(x.T).T  # (n_params, P)
+        evaluated += x.shape[1]
         full = np.vstack([x, np.full((1, x.shape[1]), 4.0)]) if not fit_delta else x
         return batch.rmse(full)
 
@@ -120,7 +124,7 @@ def _fit(job: tuple) -> tuple[str, np.ndarray, float, int]:
         popsize=popsize, tol=1e-6, polish=False,
     )
     best = np.r_[result.x, 4.0] if not fit_delta else result.x
-    return driver_id, best, float(result.fun), int(result.nfev) * int(batch.n_valid)
+    return driver_id, best, float(result.fun), evaluated * int(batch.n_valid)
 
 
 def calibrate(
