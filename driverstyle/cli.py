@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -185,6 +186,31 @@ def _cmd_crosscheck(args) -> int:
     return 0
 
 
+def _cmd_batch(args) -> int:
+    from driverstyle.batch import run_batch
+
+    summary = run_batch(args.grid, args.out, workers=args.workers, timeout=args.timeout, progress=not args.quiet)
+    counts = summary["status"].value_counts().to_dict()
+    print(f"wrote {Path(args.out) / 'summary.parquet'}: {len(summary)} runs, "
+          + ", ".join(f"{n} {status}" for status, n in sorted(counts.items())))
+    return 0
+
+
+def _cmd_report(args) -> int:
+    from driverstyle.report import build_report
+
+    page = build_report(
+        demos=Path(args.demos), model=Path(args.model),
+        profiles=Path(args.profiles) if args.profiles else None,
+        crosscheck=Path(args.crosscheck) if args.crosscheck else None,
+        out=Path(args.out), seed=args.seed, rollout_episodes=args.episodes,
+        bc_model=Path(args.bc_model) if args.bc_model else None, train_bc=not args.no_bc,
+        command=" ".join(["driverstyle", *sys.argv[1:]]),
+    )
+    print(f"wrote {page} and {page.with_name('report.json')}")
+    return 0
+
+
 def _cmd_demo(args) -> int:
     from driverstyle.demo import run_demo
 
@@ -306,6 +332,30 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of the optimiser")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_calibrate)
+
+    p = sub.add_parser("batch", help="a grid of generate or drive runs on local cores",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("grid", help="grid file (TOML), see demos/grid_example.toml")
+    p.add_argument("--out", required=True, help="output folder; complete runs already there are skipped")
+    p.add_argument("--backend", choices=("local",), default="local", help="where runs execute (a process per run)")
+    p.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 1)), help="runs at once")
+    p.add_argument("--timeout", type=float, default=600.0, help="seconds a run may take before it is killed")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_batch)
+
+    p = sub.add_parser("report", help="one HTML page over demonstrations, a model, its calibration and crosscheck",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--demos", required=True, help="the demonstrations table the model learned from")
+    p.add_argument("--model", required=True, help="model.pt from train")
+    p.add_argument("--profiles", default=None, help="profiles.json (or .xml) from calibrate: adds the Calibration section")
+    p.add_argument("--crosscheck", default=None, help="output folder of crosscheck: adds the cross-simulator section")
+    bc = p.add_mutually_exclusive_group()
+    bc.add_argument("--bc-model", default=None, help="plain BC model.pt (default: BC trained on --demos with the model's settings)")
+    bc.add_argument("--no-bc", action="store_true", help="no BC baseline")
+    p.add_argument("--episodes", type=int, default=3, help="rollout episodes per driver")
+    p.add_argument("--seed", type=int, default=0, help="seed of the rollouts")
+    p.add_argument("--out", required=True, help="output folder (index.html, report.json, figures)")
+    p.set_defaults(func=_cmd_report)
 
     p = sub.add_parser("demo", help="the whole pipeline on the built-in scenario at a small size")
     p.add_argument("--out", required=True, help="output folder")

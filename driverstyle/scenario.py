@@ -154,6 +154,21 @@ class Scenario:
         scenario.sample_episode(np.random.default_rng(0), ego_idm=IDMParams(1.0, 1.5, 1.5, 2.0, 25.0))
         return scenario
 
+    def with_overrides(self, overrides: dict[str, dict]) -> "Scenario":
+        """A copy with ``{section: {key: value}}`` replacing entries of the parsed toml, validated
+        like the file (e.g. ``{"background": {"count": [30, 30]}}``)."""
+        raw = {k: (dict(v) if isinstance(v, dict) else v) for k, v in self.raw.items()}
+        for section, values in overrides.items():
+            if section not in raw or not isinstance(raw[section], dict):
+                raise ScenarioError(f"scenario {self.name}: no section [{section}] to override")
+            unknown = sorted(set(values) - set(raw[section]))
+            if unknown:
+                raise ScenarioError(f"scenario {self.name}: [{section}] has no key {unknown[0]!r}; keys: {', '.join(raw[section])}")
+            raw[section].update(values)
+        copy = replace(self, raw=raw)
+        copy.sample_episode(np.random.default_rng(0), ego_idm=IDMParams(1.0, 1.5, 1.5, 2.0, 25.0))
+        return copy
+
     # ----------------------------------------------------------------------------------------
 
     def max_duration(self) -> float:
@@ -297,8 +312,10 @@ def available_scenarios() -> list[str]:
     return sorted(p.name for p in root.iterdir() if (p / "scenario.toml").is_file())
 
 
-def load_scenario(name_or_path: str = DEFAULT_SCENARIO) -> Scenario:
-    """A built-in scenario by name, or a folder holding a ``scenario.toml``."""
+def load_scenario(name_or_path: "str | Scenario" = DEFAULT_SCENARIO) -> Scenario:
+    """A built-in scenario by name, or a folder holding a ``scenario.toml`` (a Scenario passes through)."""
+    if isinstance(name_or_path, Scenario):
+        return name_or_path
     path = Path(name_or_path)
     if (path / "scenario.toml").is_file():
         return Scenario.from_folder(path)

@@ -1,0 +1,40 @@
+"""Batch scaling: 200 car_following runs with 2 workers against 1, measured in one run.
+
+Each run is one `generate` episode (1 keep_speed driver, 20 s) in its own process. Target: the
+2-worker batch ≥ 1.7× faster than the 1-worker one.
+
+    python benchmarks/batch.py [--runs 200]
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+from driverstyle.batch import run_batch
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--runs", type=int, default=200)
+    args = ap.parse_args()
+    folder = Path(tempfile.mkdtemp(prefix="bench-batch-"))
+    grid = folder / "grid.toml"
+    grid.write_text(
+        'job = "generate"\nscenario = "car_following"\n[fixed]\nstyles = ["keep_speed"]\n'
+        f"drivers_per_style = 1\nepisodes = 1\nduration = 20.0\n[axes]\nseed = {list(range(args.runs))}\n"
+    )
+    times = {}
+    for workers in (1, 2):
+        t0 = time.perf_counter()
+        summary = run_batch(grid, folder / f"w{workers}", workers=workers, progress=False)
+        times[workers] = time.perf_counter() - t0
+        failed = int((summary["status"] != "complete").sum())
+        print(f"{workers} worker(s): {times[workers]:.1f} s for {len(summary)} runs ({failed} failed)")
+    print(f"speed-up 2 workers / 1: {times[1] / times[2]:.2f}x (target >= 1.7x)")
+
+
+if __name__ == "__main__":
+    main()

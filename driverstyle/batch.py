@@ -1,0 +1,255 @@
+"""``batch``: a grid of scenario runs (``generate`` or ``drive``) on local cores.
+
+A grid file (TOML) names the job, the fixed settings and the parameter axes::
+
+    job = "generate"                     # or "drive" (then: model = "model.pt")
+    scenario = "car_following"
+    mode = "product"                     # every combination of the axes; "list": the [[runs]] only
+    [fixed]                              # settings of every run
+    styles = ["aggressive", "keep_speed"]
+    drivers_per_style = 1
+    episodes = 1
+    [axes]                               # one value per run from each axis
+    seed = [0, 1, 2]
+    duration = [10.0, 20.0]              # s
+    background_count = [20, 40]          # vehicles
+    ego_speed = [22.0, 25.0]             # m/s at t = 0
+    leader_speed = [24.0, 27.0]          # m/s at t = 0
+
+Each run has a stable id (a hash of its parameters) and its own folder ``DIR/runs/<id>/`` with
+``table.parquet`` and ``metrics.json``, both written atomically, ``metrics.json`` last: a run is
+complete when its ``metrics.json`` is. Every run gets its own process (libsumo runs one
+simulation per process, and a crash inside SUMO takes only that run's process with it); a run
+that raises, dies or overruns ``timeout`` is retried once, then recorded as failed, and the others
+go on. Re-running the same grid into the same folder skips the complete runs (resume).
+``DIR/summary.parquet`` holds one row per run: parameters, metrics, status, error, wall time.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+import multiprocessing
+import multiprocessing.connection
+import os
+import time
+import tomllib
+import traceback
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import pandas as pd
+from tqdm.auto import tqdm
+
+from driverstyle.metrics import group_stats
+from driverstyle.scenario import load_scenario
+from driverstyle.table import atomic_write, write_table
+from driverstyle.types import DriverstyleError
+
+#: Axis name → (scenario section, key, as a range) for the scenario's own parameters.
+SCENARIO_AXES = {
+    "background_count": ("background", "count", True),
+    "ego_speed": ("ego", "speed", False),
+    "leader_speed": ("leader", "speed", True),
+    "leader_gap": ("leader", "gap", True),
+}
+#: Axes that are arguments of the job itself.
+JOB_AXES = {"seed", "duration", "episodes", "drivers_per_style"}
+RETRIES = 1
+
+
+class GridError(DriverstyleError):
+    """A grid file that cannot be run."""
+
+
+@dataclass(frozen=True)
+class Run:
+    """One run of the grid: its stable id and its parameters."""
+
+    run_id: str
+    params: dict
+
+
+def run_id(params: dict) -> str:
+    """A stable id: the first 12 hex digits of the SHA-256 of the sorted parameters."""
+    return hashlib.sha256(json.dumps(params, sort_keys=True).encode()).hexdigest()[:12]
+
+
+def _job_generate(params: dict, scenario) -> pd.DataFrame:
+    from driverstyle.generate import generate
+
+    kwargs = {k: params[k] for k in ("styles", "style_file", "drivers_per_style", "episodes", "duration", "seed") if k in params}
+    return generate(scenario=scenario, progress=False, **kwargs).table
+
+
+def _job_drive(params: dict, scenario) -> pd.DataFrame:
+    from driverstyle.drive import drive
+    from driverstyle.learn.model import load
+
+    model = load(params["model"])
+    who = {"driver": params.get("driver"), "style": params.get("style")}
+    kwargs = {k: params[k] for k in ("episodes", "duration", "seed", "controlled") if k in params}
+    return drive(model, all_drivers=not any(who.values()), scenario=scenario, progress=False, **who, **kwargs).table
+
+
+#: The jobs a grid may name: a function (parameters, scenario) → trajectory table.
+JOBS: dict[str, Callable[[dict, object], pd.DataFrame]] = {"generate": _job_generate, "drive": _job_drive}
+
+
+def load_grid(path: str | Path) -> tuple[str, list[Run]]:
+    """The job name and the runs of a grid file; every check happens here, before any run."""
+    path = Path(path)
+    try:
+        raw = tomllib.loads(path.read_text())
+    except OSError as exc:
+        raise GridError(f"{path}: cannot read grid file ({exc.strerror})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise GridError(f"{path}: not valid TOML ({exc})") from None
+    job = raw.get("job")
+    if job not in JOBS:
+        raise GridError(f"{path}: job {job!r} is unknown; valid: {', '.join(JOBS)}")
+    known = {"job", "scenario", "mode", "fixed", "axes", "runs", "model"}
+    unknown = sorted(set(raw) - known)
+    if unknown:
+        raise GridError(f"{path}: unknown key {unknown[0]!r}; valid: {', '.join(sorted(known))}")
+    fixed = dict(raw.get("fixed", {}))
+    if "model" in raw:
+        model = Path(raw["model"])
+        model = model if model.is_absolute() else (path.parent / model)
+        if not model.is_file():
+            raise GridError(f"{path}: model {raw['model']!r} not found")
+        fixed["model"] = str(model.resolve())
+    elif job == "drive":
+        raise GridError(f"{path}: a drive grid needs model = \"model.pt\"")
+    axes = raw.get("axes", {})
+    valid_axes = sorted(JOB_AXES | set(SCENARIO_AXES) | {"scenario"})
+    for name, values in axes.items():
+        if name not in valid_axes:
+            raise GridError(f"{path}: unknown axis {name!r}; valid: {', '.join(valid_axes)}")
+        if not isinstance(values, list) or not values:
+            raise GridError(f"{path}: axis {name!r} must be a non-empty list, got {values!r}")
+    mode = raw.get("mode", "product")
+    if mode == "product":
+        names = sorted(axes)
+        combos = [dict(zip(names, values)) for values in itertools.product(*(axes[n] for n in names))]
+    elif mode == "list":
+        combos = [dict(r) for r in raw.get("runs", [])]
+        if not combos:
+            raise GridError(f"{path}: mode = \"list\" needs [[runs]] tables")
+        for combo in combos:
+            bad = sorted(set(combo) - set(valid_axes))
+            if bad:
+                raise GridError(f"{path}: [[runs]] has unknown axis {bad[0]!r}; valid: {', '.join(valid_axes)}")
+    else:
+        raise GridError(f"{path}: mode {mode!r} is unknown; valid: product, list")
+    scenario = raw.get("scenario", "car_following")
+    runs = []
+    for combo in combos:
+        params = {"job": job, "scenario": scenario, **fixed, **combo}
+        _scenario_of(params)  # unknown scenario or bad override: refuse before anything starts
+        runs.append(Run(run_id(params), params))
+    if len({r.run_id for r in runs}) != len(runs):
+        raise GridError(f"{path}: two runs have the same parameters")
+    return job, runs
+
+
+def _scenario_of(params: dict):
+    sc = load_scenario(params["scenario"])
+    overrides: dict[str, dict] = {}
+    for axis, (section, key, as_range) in SCENARIO_AXES.items():
+        if axis in params:
+            value = params[axis]
+            overrides.setdefault(section, {})[key] = [value, value] if as_range else value
+    return sc.with_overrides(overrides) if overrides else sc
+
+
+def _execute(run: Run, folder: Path) -> None:
+    """The body of a run's process: write the table, then the metrics (the completion mark)."""
+    try:
+        t0 = time.perf_counter()
+        table = JOBS[run.params["job"]](run.params, _scenario_of(run.params))
+        write_table(table, folder / "table.parquet")
+        stats = group_stats(table.assign(style="all"), by="style")[0]
+        metrics = {k: stats[k] for k in ("episodes", "avg_speed", "mean_gap", "total_distance", "collisions")}
+        metrics["run_seconds"] = time.perf_counter() - t0
+        atomic_write(folder / "metrics.json", lambda tmp: tmp.write_text(json.dumps(metrics)))
+    except BaseException as exc:  # noqa: BLE001 - everything a run does wrong is its error
+        message = f"{type(exc).__name__}: {exc}".splitlines()[0]
+        atomic_write(folder / "error.json", lambda tmp: tmp.write_text(json.dumps({"error": message, "trace": traceback.format_exc()})))
+        os._exit(1)
+    os._exit(0)
+
+
+def run_batch(grid: str | Path, out: str | Path, *, workers: int = 1, timeout: float = 600.0, progress: bool = True) -> pd.DataFrame:
+    """Run every run of ``grid`` once into ``out`` (resuming), return and write the summary."""
+    job, runs = load_grid(grid)
+    if workers < 1:
+        raise GridError(f"workers must be ≥ 1, got {workers}")
+    out = Path(out)
+    (out / "runs").mkdir(parents=True, exist_ok=True)
+    records: dict[str, dict] = {}
+    pending = []
+    for run in runs:
+        folder = out / "runs" / run.run_id
+        if (folder / "metrics.json").is_file():
+            records[run.run_id] = {"status": "complete", "error": None, "attempts": 0, "wall_seconds": 0.0, "resumed": True}
+        else:
+            pending.append((run, 0))
+    ctx = multiprocessing.get_context("fork")  # children start from the parent's imports: fast
+    running: dict = {}
+    failures = 0
+    bar = tqdm(total=len(runs), initial=len(runs) - len(pending), desc="batch", unit="run", disable=None if progress else True)
+    while pending or running:
+        while pending and len(running) < workers:
+            run, attempt = pending.pop(0)
+            folder = out / "runs" / run.run_id
+            folder.mkdir(parents=True, exist_ok=True)
+            (folder / "error.json").unlink(missing_ok=True)
+            process = ctx.Process(target=_execute, args=(run, folder), daemon=True)
+            process.start()
+            running[process.sentinel] = (process, run, attempt, time.perf_counter())
+        multiprocessing.connection.wait(list(running), timeout=0.2)
+        for sentinel, (process, run, attempt, started) in list(running.items()):
+            elapsed = time.perf_counter() - started
+            if process.is_alive() and elapsed < timeout:
+                continue
+            if process.is_alive():
+                process.kill()
+                process.join()
+                error = f"timed out after {timeout:g} s"
+            else:
+                process.join()
+                folder = out / "runs" / run.run_id
+                if process.exitcode == 0 and (folder / "metrics.json").is_file():
+                    error = None
+                elif (folder / "error.json").is_file():
+                    error = json.loads((folder / "error.json").read_text())["error"]
+                else:
+                    error = f"the run's process died (exit code {process.exitcode})"
+            del running[sentinel]
+            if error is not None and attempt < RETRIES:
+                pending.append((run, attempt + 1))
+                continue
+            failures += error is not None
+            records[run.run_id] = {"status": "failed" if error else "complete", "error": error,
+                                   "attempts": attempt + 1, "wall_seconds": elapsed, "resumed": False}
+            bar.update()
+            bar.set_postfix(failed=failures)
+    bar.close()
+    return _write_summary(runs, records, out)
+
+
+def _write_summary(runs: list[Run], records: dict[str, dict], out: Path) -> pd.DataFrame:
+    rows = []
+    for run in runs:
+        row = {"run_id": run.run_id, **{f"param_{k}": (json.dumps(v) if isinstance(v, (list, dict)) else v) for k, v in run.params.items()}}
+        row.update(records[run.run_id])
+        metrics = out / "runs" / run.run_id / "metrics.json"
+        if row["status"] == "complete" and metrics.is_file():
+            row.update(json.loads(metrics.read_text()))
+        rows.append(row)
+    summary = pd.DataFrame(rows)
+    atomic_write(out / "summary.parquet", lambda tmp: summary.to_parquet(tmp, index=False))
+    return summary
