@@ -350,7 +350,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--profiles", default=None, help="profiles.json (or .xml) from calibrate: adds the Calibration section")
     p.add_argument("--crosscheck", default=None, help="output folder of crosscheck: adds the cross-simulator section")
     bc = p.add_mutually_exclusive_group()
-    bc.add_argument("--bc-model", default=None, help="plain BC model.pt (default: BC trained on --demos with the model's settings)")
+    bc.add_argument("--bc-model", default=None, help="plain BC model.pt; without it, BC is trained on --demos with the model's settings")
     bc.add_argument("--no-bc", action="store_true", help="no BC baseline")
     p.add_argument("--episodes", type=int, default=3, help="rollout episodes per driver")
     p.add_argument("--seed", type=int, default=0, help="seed of the rollouts")
