@@ -1,4 +1,4 @@
-"""``batch``: a grid of scenario runs (``generate`` or ``drive``) on local cores.
+"""``batch``: a grid of scenario runs (``generate`` or ``drive``) on local cores or Ray.
 
 A grid file (TOML) names the job, the fixed settings and the parameter axes::
 
@@ -165,42 +165,84 @@ def _scenario_of(params: dict):
     return sc.with_overrides(overrides) if overrides else sc
 
 
+def _perform(run: Run, folder: Path) -> None:
+    """Do one run: write its table, then its metrics (the completion mark). Raises on failure."""
+    t0 = time.perf_counter()
+    folder.mkdir(parents=True, exist_ok=True)
+    table = JOBS[run.params["job"]](run.params, _scenario_of(run.params))
+    write_table(table, folder / "table.parquet")
+    stats = group_stats(table.assign(style="all"), by="style")[0]
+    metrics = {k: stats[k] for k in ("episodes", "avg_speed", "mean_gap", "total_distance", "collisions")}
+    metrics["run_seconds"] = time.perf_counter() - t0
+    atomic_write(folder / "metrics.json", lambda tmp: tmp.write_text(json.dumps(metrics)))
+
+
+def _one_line(exc: BaseException) -> str:
+    return f"{type(exc).__name__}: {exc}".splitlines()[0]
+
+
 def _execute(run: Run, folder: Path) -> None:
-    """The body of a run's process: write the table, then the metrics (the completion mark)."""
+    """The body of a run's own process (local backend): :func:`_perform`, errors to error.json."""
     try:
-        t0 = time.perf_counter()
-        table = JOBS[run.params["job"]](run.params, _scenario_of(run.params))
-        write_table(table, folder / "table.parquet")
-        stats = group_stats(table.assign(style="all"), by="style")[0]
-        metrics = {k: stats[k] for k in ("episodes", "avg_speed", "mean_gap", "total_distance", "collisions")}
-        metrics["run_seconds"] = time.perf_counter() - t0
-        atomic_write(folder / "metrics.json", lambda tmp: tmp.write_text(json.dumps(metrics)))
+        _perform(run, folder)
     except BaseException as exc:  # noqa: BLE001 - everything a run does wrong is its error
-        message = f"{type(exc).__name__}: {exc}".splitlines()[0]
+        message = _one_line(exc)
         atomic_write(folder / "error.json", lambda tmp: tmp.write_text(json.dumps({"error": message, "trace": traceback.format_exc()})))
         os._exit(1)
     os._exit(0)
 
 
-def run_batch(grid: str | Path, out: str | Path, *, workers: int = 1, timeout: float = 600.0, progress: bool = True) -> pd.DataFrame:
-    """Run every run of ``grid`` once into ``out`` (resuming), return and write the summary."""
+def run_batch(
+    grid: str | Path,
+    out: str | Path,
+    *,
+    workers: int = 1,
+    timeout: float = 600.0,
+    backend: str = "local",
+    address: str | None = None,
+    progress: bool = True,
+) -> pd.DataFrame:
+    """Run every run of ``grid`` once into ``out`` (resuming), return and write the summary.
+
+    ``backend="local"``: a process per run, ``workers`` at a time. ``backend="ray"``: the runs
+    as Ray tasks on the cluster at ``address`` (``ray.init(address=...)``), or on a local Ray
+    instance of ``workers`` CPUs when no address is given.
+    """
     job, runs = load_grid(grid)
     if workers < 1:
         raise GridError(f"workers must be ≥ 1, got {workers}")
+    if backend not in ("local", "ray"):
+        raise GridError(f"unknown backend {backend!r}; valid: local, ray")
     out = Path(out)
     (out / "runs").mkdir(parents=True, exist_ok=True)
     records: dict[str, dict] = {}
     pending = []
     for run in runs:
-        folder = out / "runs" / run.run_id
-        if (folder / "metrics.json").is_file():
+        if (out / "runs" / run.run_id / "metrics.json").is_file():
             records[run.run_id] = {"status": "complete", "error": None, "attempts": 0, "wall_seconds": 0.0, "resumed": True}
         else:
             pending.append((run, 0))
+    bar = tqdm(total=len(runs), initial=len(runs) - len(pending), desc="batch", unit="run", disable=None if progress else True)
+    execute = _run_ray if backend == "ray" else _run_local
+    execute(pending, out, records, bar, workers=workers, timeout=timeout, address=address)
+    bar.close()
+    return _write_summary(runs, records, out)
+
+
+def _finish(run: Run, attempt: int, error: str | None, elapsed: float, pending: list, records: dict, bar) -> None:
+    """Retry a failed run once; otherwise record it."""
+    if error is not None and attempt < RETRIES:
+        pending.append((run, attempt + 1))
+        return
+    records[run.run_id] = {"status": "failed" if error else "complete", "error": error,
+                           "attempts": attempt + 1, "wall_seconds": elapsed, "resumed": False}
+    bar.update()
+    bar.set_postfix(failed=sum(r["status"] == "failed" for r in records.values()))
+
+
+def _run_local(pending: list, out: Path, records: dict, bar, *, workers: int, timeout: float, address: str | None) -> None:
     ctx = multiprocessing.get_context("fork")  # children start from the parent's imports: fast
     running: dict = {}
-    failures = 0
-    bar = tqdm(total=len(runs), initial=len(runs) - len(pending), desc="batch", unit="run", disable=None if progress else True)
     while pending or running:
         while pending and len(running) < workers:
             run, attempt = pending.pop(0)
@@ -229,16 +271,49 @@ def run_batch(grid: str | Path, out: str | Path, *, workers: int = 1, timeout: f
                 else:
                     error = f"the run's process died (exit code {process.exitcode})"
             del running[sentinel]
-            if error is not None and attempt < RETRIES:
-                pending.append((run, attempt + 1))
-                continue
-            failures += error is not None
-            records[run.run_id] = {"status": "failed" if error else "complete", "error": error,
-                                   "attempts": attempt + 1, "wall_seconds": elapsed, "resumed": False}
-            bar.update()
-            bar.set_postfix(failed=failures)
-    bar.close()
-    return _write_summary(runs, records, out)
+            _finish(run, attempt, error, elapsed, pending, records, bar)
+
+
+def _run_ray(pending: list, out: Path, records: dict, bar, *, workers: int, timeout: float, address: str | None) -> None:
+    try:
+        import ray
+    except ImportError:
+        raise GridError("the ray backend needs Ray: pip install 'driverstyle[ray]'") from None
+    started_here = not ray.is_initialized()
+    if started_here:
+        ray.init(address=address, num_cpus=None if address else workers, include_dashboard=False,
+                 log_to_driver=False, configure_logging=False)
+    # Ray's own retries are off: a failed run is retried once here, like the local backend.
+    task = ray.remote(num_cpus=1, max_retries=0)(_perform)
+    limit = workers if address is None else max(workers, len(pending))
+    running: dict = {}
+    try:
+        while pending or running:
+            while pending and len(running) < limit:
+                run, attempt = pending.pop(0)
+                running[task.remote(run, out / "runs" / run.run_id)] = (run, attempt, time.perf_counter())
+            ready, _ = ray.wait(list(running), num_returns=1, timeout=0.2)
+            for ref in list(running):
+                run, attempt, started = running[ref]
+                elapsed = time.perf_counter() - started
+                if ref in ready:
+                    try:
+                        ray.get(ref)
+                        error = None
+                    except ray.exceptions.RayTaskError as exc:
+                        error = _one_line(exc.cause if exc.cause is not None else exc)
+                    except ray.exceptions.RayError as exc:  # the worker died (a crash inside SUMO)
+                        error = f"the run's process died ({type(exc).__name__})"
+                elif elapsed >= timeout:
+                    ray.cancel(ref, force=True)
+                    error = f"timed out after {timeout:g} s"
+                else:
+                    continue
+                del running[ref]
+                _finish(run, attempt, error, elapsed, pending, records, bar)
+    finally:
+        if started_here:
+            ray.shutdown()
 
 
 def _write_summary(runs: list[Run], records: dict[str, dict], out: Path) -> pd.DataFrame:

@@ -189,7 +189,8 @@ def _cmd_crosscheck(args) -> int:
 def _cmd_batch(args) -> int:
     from driverstyle.batch import run_batch
 
-    summary = run_batch(args.grid, args.out, workers=args.workers, timeout=args.timeout, progress=not args.quiet)
+    summary = run_batch(args.grid, args.out, workers=args.workers, timeout=args.timeout, backend=args.backend,
+                        address=args.address, progress=not args.quiet)
     counts = summary["status"].value_counts().to_dict()
     print(f"wrote {Path(args.out) / 'summary.parquet'}: {len(summary)} runs, "
           + ", ".join(f"{n} {status}" for status, n in sorted(counts.items())))
@@ -333,11 +334,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_calibrate)
 
-    p = sub.add_parser("batch", help="a grid of generate or drive runs on local cores",
+    p = sub.add_parser("batch", help="a grid of generate or drive runs on local cores or Ray",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("grid", help="grid file (TOML), see demos/grid_example.toml")
     p.add_argument("--out", required=True, help="output folder; complete runs already there are skipped")
-    p.add_argument("--backend", choices=("local",), default="local", help="where runs execute (a process per run)")
+    p.add_argument("--backend", choices=("local", "ray"), default="local",
+                   help="local: a process per run; ray: Ray tasks (pip install 'driverstyle[ray]')")
+    p.add_argument("--address", default=None, help="ray: address of an existing cluster (default: a local instance)")
     p.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 1)), help="runs at once")
     p.add_argument("--timeout", type=float, default=600.0, help="seconds a run may take before it is killed")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -123,3 +123,19 @@ def test_the_shipped_example_grid_loads():
 
     job, runs = batch.load_grid(Path(__file__).resolve().parents[1] / "demos" / "grid_example.toml")
     assert job == "generate" and len(runs) == 8 and len({r.run_id for r in runs}) == 8
+
+
+@pytest.mark.slow
+def test_ray_backend_on_a_local_instance_gives_the_local_tables(tmp_path):
+    pytest.importorskip("ray", reason="the ray extra is not installed (pip install 'driverstyle[ray]')")
+    # seed 0 runs; a 999-s episode does not fit the road: an exception inside the Ray task.
+    path = grid(tmp_path, seeds="[0, 1]", extra="duration = [2.0, 999.0]")
+    local = batch.run_batch(path, tmp_path / "local", workers=2, progress=False)
+    ray_runs = batch.run_batch(path, tmp_path / "ray", workers=2, backend="ray", progress=False)
+    pd.testing.assert_frame_equal(local[["run_id", "status"]], ray_runs[["run_id", "status"]])
+    failed = ray_runs[ray_runs["status"] == "failed"]
+    assert len(failed) == 2 and failed["error"].str.contains("exceeds the road").all() and (failed["attempts"] == 2).all()
+    for run_id in local.loc[local["status"] == "complete", "run_id"]:
+        a = pd.read_parquet(tmp_path / "local" / "runs" / run_id / "table.parquet")
+        b = pd.read_parquet(tmp_path / "ray" / "runs" / run_id / "table.parquet")
+        pd.testing.assert_frame_equal(a, b)
