@@ -1,7 +1,8 @@
-"""Batch scaling: 200 car_following runs with 2 workers against 1, measured in one run.
+"""Batch scaling: 200 car_following runs with 2 workers against 1, and on Ray, in one run.
 
-Each run is one `generate` episode (1 keep_speed driver, 20 s) in its own process. Target: the
-2-worker batch ≥ 1.7× faster than the 1-worker one.
+Each run is one `generate` episode (1 keep_speed driver, 20 s). Targets: the 2-worker batch
+≥ 1.7× faster than the 1-worker one; the Ray backend on a local 2-CPU instance (its start-up
+included) within 25 % of the local 2-worker wall time.
 
     python benchmarks/batch.py [--runs 200]
 """
@@ -27,13 +28,14 @@ def main() -> None:
         f"drivers_per_style = 1\nepisodes = 1\nduration = 20.0\n[axes]\nseed = {list(range(args.runs))}\n"
     )
     times = {}
-    for workers in (1, 2):
+    for name, workers, backend in (("local, 1 worker", 1, "local"), ("local, 2 workers", 2, "local"), ("ray, 2 CPUs", 2, "ray")):
         t0 = time.perf_counter()
-        summary = run_batch(grid, folder / f"w{workers}", workers=workers, progress=False)
-        times[workers] = time.perf_counter() - t0
+        summary = run_batch(grid, folder / name.replace(", ", "_").replace(" ", ""), workers=workers, backend=backend, progress=False)
+        times[name] = time.perf_counter() - t0
         failed = int((summary["status"] != "complete").sum())
-        print(f"{workers} worker(s): {times[workers]:.1f} s for {len(summary)} runs ({failed} failed)")
-    print(f"speed-up 2 workers / 1: {times[1] / times[2]:.2f}x (target >= 1.7x)")
+        print(f"{name}: {times[name]:.1f} s for {len(summary)} runs ({failed} failed)")
+    print(f"speed-up 2 workers / 1: {times['local, 1 worker'] / times['local, 2 workers']:.2f}x (target >= 1.7x)")
+    print(f"ray / local (2 each): {times['ray, 2 CPUs'] / times['local, 2 workers']:.2f} (target <= 1.25)")
 
 
 if __name__ == "__main__":
