@@ -34,7 +34,6 @@ import multiprocessing
 import multiprocessing.connection
 import os
 import time
-import tomllib
 import traceback
 from dataclasses import dataclass
 from pathlib import Path
@@ -46,6 +45,7 @@ from tqdm.auto import tqdm
 from driverstyle.metrics import group_stats
 from driverstyle.scenario import load_scenario
 from driverstyle.table import atomic_write, write_table
+from driverstyle.tomlfile import read_toml
 from driverstyle.types import DriverstyleError
 
 #: Axis name → (scenario section, key, as a range) for the scenario's own parameters.
@@ -101,12 +101,7 @@ JOBS: dict[str, Callable[[dict, object], pd.DataFrame]] = {"generate": _job_gene
 def load_grid(path: str | Path) -> tuple[str, list[Run]]:
     """The job name and the runs of a grid file; every check happens here, before any run."""
     path = Path(path)
-    try:
-        raw = tomllib.loads(path.read_text())
-    except OSError as exc:
-        raise GridError(f"{path}: cannot read grid file ({exc.strerror})") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise GridError(f"{path}: not valid TOML ({exc})") from None
+    raw = read_toml(path, GridError, "grid file")
     job = raw.get("job")
     if job not in JOBS:
         raise GridError(f"{path}: job {job!r} is unknown; valid: {', '.join(JOBS)}")

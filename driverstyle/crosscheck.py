@@ -22,7 +22,7 @@ from driverstyle.sim.base import run_episode
 from driverstyle.sim.highway import HighwaySim
 from driverstyle.sim.sumo import SumoSim
 from driverstyle.table import atomic_write
-from driverstyle.types import DriverstyleError, IDMParams
+from driverstyle.types import POLICY_VTYPE_IDM, DriverstyleError, IDMParams
 
 REPLAY_DURATION = 60.0  # s
 
@@ -49,11 +49,11 @@ def scripted_leader(duration: float, dt: float, rng: np.random.Generator, *, sta
     return v
 
 
-def _replay_gap_rmse(spec, controller_factory) -> float:
+def _replay_gap_rmse(scenario, spec, controller_factory) -> float:
     """Follower gap RMSE (m) between SUMO and highway-env on the same leader replay."""
     gaps = []
     for sim_class in (SumoSim, HighwaySim):
-        with sim_class(load_scenario("leader_replay")) as sim:
+        with sim_class(scenario) as sim:
             controller = controller_factory()
             gaps.append(run_episode(sim, spec, controller=controller)["gap"].to_numpy())
     n = min(map(len, gaps))
@@ -96,10 +96,10 @@ def crosscheck(
         rng = np.random.default_rng([seed, index[0], 0x5245504C])
         leader = scripted_leader(REPLAY_DURATION, replay_sc.step_length, rng)
         truth = model.idm_params.get(driver_id)
-        follower = IDMParams.from_columns(truth) if truth else IDMParams(1.5, 2.5, 1.5, 2.5, 30.0)
+        follower = IDMParams.from_columns(truth) if truth else POLICY_VTYPE_IDM
         spec = replay_sc.replay_episode(follower_idm=follower, speed=leader[0], gap=30.0, leader_speeds=leader, seed=seed)
-        replay = _replay_gap_rmse(spec, lambda: PolicyController(model, index))
-        expert = _replay_gap_rmse(spec, lambda: None) if truth else None
+        replay = _replay_gap_rmse(replay_sc, spec, lambda: PolicyController(model, index))
+        expert = _replay_gap_rmse(replay_sc, spec, lambda: None) if truth else None
         stats = {name: group_stats(rows, by="driver")[0] for name, rows in rows_by_sim.items()}
         results.append({
             "driver_id": driver_id,

@@ -9,7 +9,7 @@ vehicle that collides is recorded up to that row (``collision`` True) and counte
 from __future__ import annotations
 
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pandas as pd
@@ -22,11 +22,8 @@ from driverstyle.learn.observation import features_from_arrays
 from driverstyle.scenario import DEFAULT_SCENARIO, EpisodeSpec, load_scenario
 from driverstyle.sim.base import FollowerState, run_episode
 from driverstyle.sim.sumo import SumoSim
-from driverstyle.types import DriverstyleError, IDMParams, UnknownDriverError
+from driverstyle.types import POLICY_VTYPE_IDM, DriverstyleError, IDMParams, UnknownDriverError
 
-#: The vType a controlled vehicle is inserted with when the model does not know the driver's
-#: true parameters; SUMO never drives it (the policy does), so only its length matters.
-NEUTRAL_IDM = IDMParams(accel=1.5, decel=2.5, tau=1.5, min_gap=2.5, desired_speed=25.0)
 
 
 class PolicyController:
@@ -91,8 +88,7 @@ def choose_drivers(model, *, driver: str | None = None, style: str | None = None
 def _with_controlled(spec: EpisodeSpec, idm: IDMParams, n_controlled: int) -> tuple[EpisodeSpec, tuple[str, ...]]:
     """The ego (with vType ``idm``) and the ``n_controlled - 1`` background vehicles nearest to it."""
     ego = spec.vehicles[0]
-    vehicles = list(spec.vehicles)
-    vehicles[0] = type(ego)(**{**ego.__dict__, "idm": idm})
+    vehicles = [replace(ego, idm=idm), *spec.vehicles[1:]]
     others = sorted(
         (v for v in vehicles if v.role == "background"), key=lambda v: abs(v.position - ego.position)
     )[: max(0, n_controlled - 1)]
@@ -122,7 +118,7 @@ def rollout_episodes(model, drivers: list[str], sc, *, episodes: int, duration: 
     for driver_id in drivers:
         d_index = model.driver_index(driver_id)
         truth = model.idm_params.get(driver_id)
-        idm = IDMParams.from_columns(truth) if truth else NEUTRAL_IDM
+        idm = IDMParams.from_columns(truth) if truth else POLICY_VTYPE_IDM
         for k in range(episodes):
             ep_seed = episode_seed(seed, d_index, k)
             spec = sc.sample_episode(np.random.default_rng(ep_seed), ego_idm=idm, duration=duration, seed=ep_seed)

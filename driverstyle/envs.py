@@ -29,13 +29,11 @@ from driverstyle.learn.observation import FEATURE_NAMES, features_from_arrays
 from driverstyle.scenario import DEFAULT_SCENARIO, load_scenario
 from driverstyle.sim.base import FollowerState
 from driverstyle.sim.sumo import SumoSim
-from driverstyle.types import GAP_RANGE, IDMParams
+from driverstyle.types import GAP_RANGE, POLICY_VTYPE_IDM
 
 ENV_ID = "driverstyle/CarFollowing-v0"
 ACCEL_RANGE = (-9.0, 5.0)  # m/s²: SUMO's emergency deceleration to well above any style's a
 COLLISION_REWARD = -10.0
-#: The ego's vType when SUMO never drives it (the agent does); only its length matters.
-_AGENT_IDM = IDMParams(accel=1.5, decel=2.5, tau=1.5, min_gap=2.5, desired_speed=30.0)
 
 
 def register_envs() -> None:
@@ -93,7 +91,7 @@ class CarFollowingEnv(gymnasium.Env):
             self._sim = SumoSim(self.scenario)
         # The episode's traffic (and SUMO's --seed) come from the env's seeded generator.
         episode_seed = int(self.np_random.integers(2**31))
-        spec = self.scenario.sample_episode(np.random.default_rng(episode_seed), ego_idm=_AGENT_IDM,
+        spec = self.scenario.sample_episode(np.random.default_rng(episode_seed), ego_idm=POLICY_VTYPE_IDM,
                                             duration=self.duration, seed=episode_seed)
         self._state = self._sim.reset(spec, controlled=True)
         self._steps = 0

@@ -20,7 +20,7 @@ from driverstyle.drive import PolicyController
 from driverstyle.scenario import load_scenario
 from driverstyle.sim.base import run_episode
 from driverstyle.sim.sumo import SumoSim
-from driverstyle.types import DriverstyleError, IDMParams
+from driverstyle.types import POLICY_VTYPE_IDM, DriverstyleError, IDMParams
 
 REPLAY_SCENARIO = "leader_replay"
 LEADER_JUMP = 1.0  # m; a gap that moves this much more than the speeds explain in one step is a new leader
@@ -91,7 +91,7 @@ def leader_replay(
                 raise DriverstyleError(f"episode {seg.episode_id}: step {seg.dt} s; leader replay runs at {scenario.step_length} s")
             if model is not None:
                 index = np.array([model.driver_index(seg.driver_id)])
-                follower = IDMParams.from_columns(model.idm_params[seg.driver_id]) if seg.driver_id in model.idm_params else _ANY_IDM
+                follower = IDMParams.from_columns(model.idm_params[seg.driver_id]) if seg.driver_id in model.idm_params else POLICY_VTYPE_IDM
                 controller = PolicyController(model, index)
             else:
                 if seg.driver_id not in idm:
@@ -106,10 +106,6 @@ def leader_replay(
                 "obs_gap": seg.gap[:n], "obs_speed": seg.speed[:n], "collision": rows["collision"].to_numpy(),
             }))
     return pd.concat(frames, ignore_index=True)
-
-
-#: vType of a policy-driven follower whose true parameters are unknown (only its length matters).
-_ANY_IDM = IDMParams(accel=1.5, decel=2.5, tau=1.5, min_gap=2.5, desired_speed=30.0)
 
 
 def replay_metrics(replayed: pd.DataFrame) -> pd.DataFrame:

@@ -7,7 +7,6 @@ parameters. The SUMO adapter turns it into a routes file; the highway-env adapte
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, replace
 from importlib import resources
 from pathlib import Path
@@ -15,7 +14,8 @@ from pathlib import Path
 import numpy as np
 
 from driverstyle.idm import idm_accel
-from driverstyle.types import IDMParams, ScenarioError
+from driverstyle.tomlfile import read_toml
+from driverstyle.types import POLICY_VTYPE_IDM, IDMParams, ScenarioError
 
 DEFAULT_SCENARIO = "car_following"
 
@@ -120,10 +120,7 @@ class Scenario:
     @classmethod
     def from_folder(cls, folder: Path) -> "Scenario":
         path = folder / "scenario.toml"
-        try:
-            raw = tomllib.loads(path.read_text())
-        except (OSError, tomllib.TOMLDecodeError) as exc:
-            raise ScenarioError(f"{path}: cannot read scenario file ({exc})") from None
+        raw = read_toml(path, ScenarioError, "scenario file")
         where = str(path)
         try:
             mobil = MobilParams(**raw.get("mobil", {}))
@@ -150,9 +147,7 @@ class Scenario:
         for f in (scenario.net_file, scenario.sumocfg):
             if not f.is_file():
                 raise ScenarioError(f"{where}: SUMO input {f.name!r} is missing from {folder}")
-        # Validate every section now, so that a bad file fails before any simulation starts.
-        scenario.sample_episode(np.random.default_rng(0), ego_idm=IDMParams(1.0, 1.5, 1.5, 2.0, 25.0))
-        return scenario
+        return scenario._validated()
 
     def with_overrides(self, overrides: dict[str, dict]) -> "Scenario":
         """A copy with ``{section: {key: value}}`` replacing entries of the parsed toml, validated
@@ -165,9 +160,12 @@ class Scenario:
             if unknown:
                 raise ScenarioError(f"scenario {self.name}: [{section}] has no key {unknown[0]!r}; keys: {', '.join(raw[section])}")
             raw[section].update(values)
-        copy = replace(self, raw=raw)
-        copy.sample_episode(np.random.default_rng(0), ego_idm=IDMParams(1.0, 1.5, 1.5, 2.0, 25.0))
-        return copy
+        return replace(self, raw=raw)._validated()
+
+    def _validated(self) -> "Scenario":
+        # Draw one episode now, so that a bad section fails before any simulation starts.
+        self.sample_episode(np.random.default_rng(0), ego_idm=POLICY_VTYPE_IDM)
+        return self
 
     # ----------------------------------------------------------------------------------------
 

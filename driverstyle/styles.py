@@ -7,12 +7,12 @@ Table 2 (Style BC, Sec. 4.3); ``driverstyle stats`` on a generated table shows h
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
 
+from driverstyle.tomlfile import read_toml
 from driverstyle.types import Driver, IDMParams, Style, StyleError
 
 #: Built-in styles. Units: accel, decel m/s²; tau s; min_gap m; desired_speed m/s.
@@ -43,12 +43,7 @@ _PARAM_NAMES = tuple(f.name for f in fields(IDMParams))
 def load_style_file(path: str | Path) -> dict[str, Style]:
     """Styles from a TOML file with ``[styles.<name>]`` tables (DESIGN.md's format)."""
     path = Path(path)
-    try:
-        raw = tomllib.loads(path.read_text())
-    except OSError as exc:
-        raise StyleError(f"{path}: cannot read style file ({exc.strerror})") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise StyleError(f"{path}: not valid TOML ({exc})") from None
+    raw = read_toml(path, StyleError, "style file")
     tables = raw.get("styles")
     if not isinstance(tables, dict) or not tables:
         raise StyleError(f"{path}: no [styles.<name>] table found")

@@ -121,6 +121,11 @@ class IDMParams:
         return cls(**{f.name: float(row[f"idm_{f.name}"]) for f in fields(cls)})
 
 
+#: The vType of a vehicle a policy drives (or any stand-in whose IDM never acts): SUMO and
+#: highway-env never apply its IDM, so only its length and an admissible v0 matter.
+POLICY_VTYPE_IDM = IDMParams(accel=1.5, decel=2.5, tau=1.5, min_gap=2.5, desired_speed=30.0)
+
+
 @dataclass(frozen=True)
 class Style:
     """A style: an IDM prototype and the relative spread of its drivers around it."""
