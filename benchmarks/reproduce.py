@@ -11,7 +11,10 @@
    withheld: purity and NMI of Eq. 6's choice against the true style); then the cost of driving
    20 vehicles of one simulation by the policy against SUMO driving them.
 
-    python benchmarks/reproduce.py [--episodes 10] [--quick]
+With ``--algos stylebc,bc,gail,infogail`` GAIL and InfoGAIL (BC start, PPO in SUMO, ``--env-steps``
+each) join, and the paper's comparison table (its Table 1 / Figure 5) is printed for all.
+
+    python benchmarks/reproduce.py [--algos stylebc,bc] [--env-steps 200000] [--episodes 10] [--quick]
 """
 
 from __future__ import annotations
@@ -25,7 +28,8 @@ import pandas as pd
 
 from driverstyle.drive import PolicyController, _with_controlled, drive, drive_experts
 from driverstyle.generate import generate
-from driverstyle.learn.model import TrainConfig
+from driverstyle.learn.gail import ADVERSARIAL_ALGOS, AdversarialConfig, train_adversarial
+from driverstyle.learn.model import ALGOS, TrainConfig
 from driverstyle.learn.train import accel_rmse_per_driver, train
 from driverstyle.metrics import STAT_KEYS, episode_stats
 from driverstyle.scenario import load_scenario
@@ -33,6 +37,7 @@ from driverstyle.sim.base import run_episode
 from driverstyle.sim.sumo import SumoSim
 
 FEATURES = ["avg_speed", "mean_gap"]
+ENV_STEPS = 200_000  # GAIL/InfoGAIL budget each: ~5 min of SUMO on one core
 
 
 def relative_errors(clone: pd.DataFrame, expert: pd.DataFrame) -> pd.DataFrame:
@@ -99,12 +104,40 @@ def load_idm(model):
     return IDMParams.from_columns(next(iter(model.idm_params.values())))
 
 
+def paper_table(results: dict, expert: pd.DataFrame) -> str:
+    """The paper's Table 1 / Figure 5 comparison: styles reproduced, per-style final avg_speed and
+    mean_gap of the rollouts (the experts' first), collisions, training time, environment steps."""
+    styles = sorted(episode_stats(expert)["style"].unique())
+    rows = {"expert (IDM)": {**per_style(expert, styles), "styles": "—", "collisions": "—", "train s": "—", "env steps": "—"}}
+    for algo, r in results.items():
+        rows[algo] = {**per_style(r["table"], styles), "styles": f"{sum(v > 0.5 for v in r['styles'].values())}/{len(styles)}",
+                      "collisions": f"{r['collisions']}/{r['rollouts']}", "train s": f"{r['seconds']:.0f}", "env steps": f"{r['env_steps']:,}"}
+    frame = pd.DataFrame(rows).T[["styles", *[f"{s} {k}" for s in styles for k in ("speed", "gap")], "collisions", "train s", "env steps"]]
+    return frame.to_string()
+
+
+def per_style(table: pd.DataFrame, styles: list[str]) -> dict[str, str]:
+    """Mean avg_speed (m/s) and mean_gap (m) over each style's episodes."""
+    st = episode_stats(table).groupby("style")[FEATURES].mean()
+    out = {}
+    for s in styles:
+        out[f"{s} speed"] = f"{st.loc[s, 'avg_speed']:.2f}" if s in st.index else "—"
+        out[f"{s} gap"] = f"{st.loc[s, 'mean_gap']:.1f}" if s in st.index else "—"
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--episodes", type=int, default=10, help="rollouts per driver")
     ap.add_argument("--epochs", type=int, default=None, help="override TrainConfig.epochs")
+    ap.add_argument("--algos", default="stylebc,bc", help=f"comma-separated, of: {', '.join(ALGOS)}")
+    ap.add_argument("--env-steps", type=int, default=ENV_STEPS, help="gail, infogail: environment-step budget each")
     ap.add_argument("--quick", action="store_true", help="3 rollouts per driver, skip the unsupervised run")
     args = ap.parse_args()
+    algos = [a.strip() for a in args.algos.split(",") if a.strip()]
+    unknown = [a for a in algos if a not in ALGOS]
+    if unknown or not algos:
+        ap.error(f"--algos: unknown {', '.join(unknown) or '(none given)'}; choose from {', '.join(ALGOS)}")
     n_roll = 3 if args.quick else args.episodes
 
     demos = generate(drivers_per_style=4, episodes=5, duration=20.0, seed=0, progress=False).table
@@ -112,45 +145,58 @@ def main() -> None:
     fit, held = demos[ep_number < 4], demos[ep_number == 4]
     config = TrainConfig(seed=0) if args.epochs is None else TrainConfig(seed=0, epochs=args.epochs)
 
-    models, runs = {}, {"stylebc": [], "bc": []}
-    for repeat in range(3):  # alternating, medians: the machine's load moves
-        for algo in ("stylebc", "bc"):
+    models, runs, env_steps = {}, {a: [] for a in algos}, dict.fromkeys(algos, 0)
+    table_algos = [a for a in algos if a in ("stylebc", "bc")]
+    for repeat in range(3 if table_algos else 0):  # alternating, medians: the machine's load moves
+        for algo in table_algos:
             t0 = time.perf_counter()
             model = train(fit, algo=algo, config=config, progress=False)
             runs[algo].append(time.perf_counter() - t0)
             models.setdefault(algo, model)
+    for algo in algos:
+        if algo in ADVERSARIAL_ALGOS:  # once: minutes each
+            result = train_adversarial(fit, algo=algo, config=config, adversarial=AdversarialConfig(env_steps=args.env_steps, seed=0), progress=False)
+            models[algo], runs[algo], env_steps[algo] = result.model, [result.seconds], result.env_steps
     times = {algo: float(np.median(r)) for algo, r in runs.items()}
-    drivers = models["stylebc"].driver_ids
-    expert = drive_experts(models["stylebc"], drivers, episodes=n_roll, seed=1000)
+    drivers = models[algos[0]].driver_ids
+    expert = drive_experts(models[algos[0]], drivers, episodes=n_roll, seed=1000)
     print(f"demonstrations: {demos['episode_id'].nunique()} episodes, {len(fit)} rows to train, {len(held)} held out; "
           f"rollouts: {n_roll} per driver on seeds from 1000")
     results = {}
-    for algo, model in models.items():
+    for algo in algos:
+        model = models[algo]
         rollouts = drive(model, all_drivers=True, episodes=n_roll, seed=1000, progress=False)
         rel = relative_errors(rollouts.table, expert.table)
         rmse = accel_rmse_per_driver(model, held)
         results[algo] = dict(
-            rel=rel, styles=styles_reproduced(rollouts.table, expert.table), identity=identity(rollouts.table, expert.table),
+            table=rollouts.table, rel=rel, styles=styles_reproduced(rollouts.table, expert.table), identity=identity(rollouts.table, expert.table),
             collisions=rollouts.collisions, rollouts=rollouts.table["episode_id"].nunique(),
-            rmse=float(np.sqrt(np.mean(np.square(list(rmse.values()))))),
+            rmse=float(np.sqrt(np.mean(np.square(list(rmse.values()))))), seconds=times[algo], env_steps=env_steps[algo],
         )
 
-    rel_s, rel_b = results["stylebc"]["rel"], results["bc"]["rel"]
-    print("\nper-driver relative error against the expert (Style BC | BC)")
-    print(f"{'driver':<18}" + "".join(f"{k:>24}" for k in STAT_KEYS))
-    for d in rel_s.index:
-        print(f"{d:<18}" + "".join(f"{rel_s.loc[d, k]:>13.1%} | {rel_b.loc[d, k]:>7.1%}" for k in STAT_KEYS))
-    print(f"{'median':<18}" + "".join(f"{rel_s[k].median():>13.1%} | {rel_b[k].median():>7.1%}" for k in STAT_KEYS)
-          + "   (targets: 3%, 10%, 3%)")
-    for algo in ("stylebc", "bc"):
+    if {"stylebc", "bc"} <= set(algos):
+        rel_s, rel_b = results["stylebc"]["rel"], results["bc"]["rel"]
+        print("\nper-driver relative error against the expert (Style BC | BC)")
+        print(f"{'driver':<18}" + "".join(f"{k:>24}" for k in STAT_KEYS))
+        for d in rel_s.index:
+            print(f"{d:<18}" + "".join(f"{rel_s.loc[d, k]:>13.1%} | {rel_b.loc[d, k]:>7.1%}" for k in STAT_KEYS))
+        print(f"{'median':<18}" + "".join(f"{rel_s[k].median():>13.1%} | {rel_b[k].median():>7.1%}" for k in STAT_KEYS)
+              + "   (targets: 3%, 10%, 3%)")
+    for algo in algos:
         r = results[algo]
         n_styles = sum(v > 0.5 for v in r["styles"].values())
         shares = ", ".join(f"{s} {v:.0%}" for s, v in r["styles"].items())
+        rate = f"{len(fit) * config.epochs / times[algo]:.0f} rows/s" if algo in table_algos else f"{r['env_steps']:,} environment steps"
         print(f"\n{algo}: styles reproduced {n_styles}/3 ({shares}); driver identity {r['identity']:.0%}; "
               f"collisions {r['collisions']} in {r['rollouts']} rollouts; held-out open-loop accel RMSE {r['rmse']:.4f} m/s²; "
-              f"training {times[algo]:.1f} s, median of 3 ({len(fit) * config.epochs / times[algo]:.0f} rows/s)")
-    print(f"\nopen-loop RMSE ratio Style BC / BC: {results['stylebc']['rmse'] / results['bc']['rmse']:.2f} (target <= 0.6)")
-    print(f"training throughput ratio Style BC / BC: {times['bc'] / times['stylebc']:.2f} (target >= 0.5)")
+              f"training {times[algo]:.1f} s{', median of 3' if algo in table_algos else ''} ({rate})")
+    print("\nthe paper's comparison (Table 1 / Figure 5) on the built-in three styles; per style: mean avg_speed m/s, mean_gap m of the rollouts")
+    print(paper_table(results, expert.table))
+    if {"stylebc", "bc"} <= set(algos):
+        print(f"\nopen-loop RMSE ratio Style BC / BC: {results['stylebc']['rmse'] / results['bc']['rmse']:.2f} (target <= 0.6)")
+        print(f"training throughput ratio Style BC / BC: {times['bc'] / times['stylebc']:.2f} (target >= 0.5)")
+    if "stylebc" not in algos:
+        return
 
     if not args.quick:
         anonymous = demos.assign(driver_id="anonymous")  # driver ids withheld

@@ -64,6 +64,8 @@ def _cmd_stats(args) -> int:
 def _cmd_train(args) -> int:
     from dataclasses import replace
 
+    from driverstyle.types import DriverstyleError
+
     from driverstyle.learn.model import TrainConfig, save
     from driverstyle.learn.train import train
     from driverstyle.table import read_table
@@ -78,10 +80,37 @@ def _cmd_train(args) -> int:
     # Eq. 6 warm-up epochs only matter with --styles; keep them below a short --epochs.
     overrides["warmup_epochs"] = max(0, min(TrainConfig().warmup_epochs, args.epochs - 1))
     config = replace(TrainConfig(), **overrides)
+    if args.algo in ("gail", "infogail"):
+        from driverstyle.learn.gail import AdversarialConfig, train_adversarial
+
+        adversarial = {"scenario": args.scenario, "seed": args.seed}
+        if args.env_steps is not None:
+            adversarial["env_steps"] = args.env_steps
+        if args.algo == "infogail":
+            adversarial["n_codes"] = args.styles if args.styles is not None else _n_labelled_styles(table)
+        elif args.styles is not None:
+            raise DriverstyleError("--styles N goes with --algo stylebc (N style vectors) or infogail (N latent codes), not gail")
+        result = train_adversarial(table, algo=args.algo, config=config, adversarial=AdversarialConfig(**adversarial), progress=not args.quiet)
+        model = result.model
+        save(model, out)
+        print(f"wrote {out}: {model.algo}, {len(model.driver_ids)} drivers, {model.n_styles} latent codes, "
+              f"{result.env_steps} environment steps in {result.seconds:.0f} s")
+        return 0
     model = train(table, algo=args.algo, n_styles=args.styles, config=config, progress=not args.quiet)
     save(model, out)
     print(f"wrote {out}: {model.algo}, {len(model.driver_ids)} drivers, {model.n_styles} style vectors")
     return 0
+
+
+def _n_labelled_styles(table) -> int:
+    """InfoGAIL's default number of codes: the styles the table names."""
+    from driverstyle.types import DriverstyleError
+
+    styles = table["style"].dropna().astype(str) if "style" in table.columns else []
+    n = len(set(styles) - {""})
+    if n < 2:
+        raise DriverstyleError("the table names fewer than 2 styles: give InfoGAIL's number of latent codes with --styles N")
+    return n
 
 
 def _bad_path(path: Path):
@@ -245,16 +274,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print a JSON list, one object per group")
     p.set_defaults(func=_cmd_stats)
 
-    from driverstyle.learn.model import TrainConfig
+    from driverstyle.learn.model import ALGOS, TrainConfig
 
     defaults = TrainConfig()
     p = sub.add_parser("train", help="learn Style BC (one embedding per driver) or plain BC from a table",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("table", help="trajectory table (.parquet or .csv)")
     p.add_argument("--out", required=True, help="model file to write (model.pt)")
-    p.add_argument("--algo", choices=("stylebc", "bc"), default="stylebc", help="algorithm")
+    p.add_argument("--algo", choices=ALGOS, default="stylebc",
+                   help="stylebc, bc: from the table; gail, infogail: BC, then adversarial imitation in SUMO")
     p.add_argument("--styles", type=int, default=None, metavar="N",
-                   help="N style vectors chosen per episode by Eq. 6, instead of one per driver id")
+                   help="stylebc: N style vectors chosen per episode by Eq. 6, instead of one per driver id; "
+                        "infogail: N latent codes (default: the styles the table names)")
+    p.add_argument("--env-steps", type=int, default=None,
+                   help="gail, infogail: simulator steps of rollouts, 0.1 s each (default: 100000)")
+    p.add_argument("--scenario", default="car_following", help="gail, infogail: the scenario they learn in")
     p.add_argument("--style-dim", type=int, default=defaults.style_dim, help="d, length of a style vector")
     p.add_argument("--shared-sizes", type=int, nargs="+", default=list(defaults.shared_sizes), metavar="W",
                    help="widths of the shared layers θ")

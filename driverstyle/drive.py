@@ -41,7 +41,7 @@ class PolicyController:
         self._past: deque[FollowerState] = deque(maxlen=self.history + 1)
         # The mean action runs in numpy with the weights copied once (torch's per-call
         # overhead dominates a forward over a few dozen rows); sampling goes through torch.
-        self._mean_action = None if sample else NumpyPolicy(model, None if model.algo == "bc" else self.driver_index)
+        self._mean_action = None if sample else NumpyPolicy(model, self.driver_index if model.uses_styles else None)
 
     def __call__(self, state: FollowerState) -> np.ndarray:
         if not self._past:

@@ -246,7 +246,7 @@ def _reproduction_sections(model, bc, table: pd.DataFrame, out: Path, *, seed: i
     duration = float(round(durations.median(), 6))
     drivers = list(model.driver_ids)
     with_experts = bool(drivers) and all(d in model.idm_params for d in drivers)
-    label = "Style BC" if model.algo == "stylebc" else model.algo.upper()
+    label = {"stylebc": "Style BC", "bc": "BC", "gail": "GAIL", "infogail": "InfoGAIL"}.get(model.algo, model.algo)
     try:
         rollouts = {}
         if with_experts:

@@ -293,8 +293,8 @@ def test_unknown_driver_and_unknown_algorithm_are_named(split, stylebc):
         stylebc.act(np.zeros((2, 4)), np.array([0, 99]))
     with pytest.raises(UnknownDriverError, match="'stranger'"):
         accel_rmse_per_driver(stylebc, split[1].assign(driver_id="stranger"))
-    with pytest.raises(DriverstyleError, match="stylebc, bc"):
-        train(split[0], algo="gail", progress=False)
+    with pytest.raises(DriverstyleError, match="stylebc, bc, gail, infogail"):
+        train(split[0], algo="ppo", progress=False)
 
 
 # --------------------------------------------------------------------------------------------

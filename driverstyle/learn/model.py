@@ -26,7 +26,9 @@ from driverstyle.types import DriverstyleError, ModelFileError, UnknownDriverErr
 
 FORMAT_TAG = "driverstyle-model"
 FORMAT_VERSION = 1
-ALGOS: tuple[str, ...] = ("stylebc", "bc")
+ALGOS: tuple[str, ...] = ("stylebc", "bc", "gail", "infogail")
+#: Algorithms whose policy takes a style vector (InfoGAIL's latent codes play the role of styles).
+STYLED_ALGOS: tuple[str, ...] = ("stylebc", "infogail")
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 
 
@@ -233,7 +235,7 @@ class StyleBCModel:
     when driver ids were known, the vector most of its episodes chose (Eq. 6) with ``n_styles``.
     """
 
-    algo: str  # "stylebc" or "bc"
+    algo: str  # one of ALGOS
     config: TrainConfig
     net: StyleBCNet
     driver_ids: list[str]
@@ -242,6 +244,11 @@ class StyleBCModel:
     dt: float  # s, the table's time step
     idm_params: dict[str, dict[str, float]]  # driver id → its ``idm_*`` columns, when the table had them
     episode_rows: dict[tuple[str, str], int] = field(default_factory=dict)  # n_styles only: (driver_id, episode_id) → row of C
+
+    @property
+    def uses_styles(self) -> bool:
+        """Whether the policy takes a style vector (stylebc, infogail) or not (bc, gail)."""
+        return self.algo in STYLED_ALGOS
 
     @property
     def n_features(self) -> int:
@@ -270,8 +277,8 @@ class StyleBCModel:
     def act(self, features: np.ndarray, driver_index: np.ndarray | int | None = None, sample: bool = False, rng: np.random.Generator | None = None) -> np.ndarray:
         """Accelerations (m/s², float64, one per row of ``features``) in one forward pass.
 
-        ``driver_index`` (per row, or one for all) picks each vehicle's driver; None, or a bc
-        model, uses the style-free target policy. The mean action unless ``sample``, which draws
+        ``driver_index`` (per row, or one for all) picks each vehicle's driver; None, or a model
+        without styles (bc, gail), uses the style-free target policy. The mean action unless ``sample``, which draws
         from the policy's Gaussian with ``rng``.
         """
         obs = np.asarray(features, dtype=np.float32)
@@ -291,7 +298,7 @@ class StyleBCModel:
         return accel.cpu().numpy().astype(np.float64)
 
     def _rows(self, driver_index, n: int) -> torch.Tensor | None:
-        if driver_index is None or self.algo == "bc":
+        if driver_index is None or not self.uses_styles:
             return None
         index = np.broadcast_to(np.asarray(driver_index, dtype=np.int64), (n,))
         outside = index[(index < 0) | (index >= len(self.driver_ids))]
@@ -301,7 +308,7 @@ class StyleBCModel:
 
     def act_rows(self, table: pd.DataFrame, driver_id: str | None) -> np.ndarray:
         """Open-loop accelerations (m/s²) on a table's rows, as driver ``driver_id`` (ignored by bc)."""
-        index = None if self.algo == "bc" or driver_id is None else self.driver_index(driver_id)
+        index = None if not self.uses_styles or driver_id is None else self.driver_index(driver_id)
         return self.act(features_from_table(table, history=self.config.history), index)
 
     def episode_errors(self, table: pd.DataFrame, *, metric: str = "nll") -> pd.DataFrame:
@@ -312,7 +319,7 @@ class StyleBCModel:
         action, (m/s²)². Lower is better.
         """
         if self.net.style is None:
-            raise DriverstyleError("a bc model has no style vectors to compare episodes with; train with --algo stylebc")
+            raise DriverstyleError(f"a {self.algo} model has no style vectors to compare episodes with; train with --algo stylebc")
         codes, keys = episode_codes(table)
         accel = table["accel"].to_numpy(dtype=np.float32)
         known = np.isfinite(accel)
@@ -399,15 +406,16 @@ def _model_from_payload(payload: dict) -> StyleBCModel:
     driver_ids = _typed(payload, "driver_ids", list)
     driver_rows = np.asarray(_typed(payload, "driver_rows", list), dtype=np.int64)
     n_styles = style_table.shape[0] if style_table.ndim == 2 else -1
-    if algo == "stylebc" and (style_table.shape != (n_styles, config.style_dim) or n_styles < 1):
+    styled = algo in STYLED_ALGOS
+    if styled and (style_table.shape != (n_styles, config.style_dim) or n_styles < 1):
         raise _Damaged(f"style table of shape {tuple(style_table.shape)}")
-    if len(driver_rows) != len(driver_ids) or not all(isinstance(d, str) for d in driver_ids) or (algo == "stylebc" and len(driver_rows) and not 0 <= driver_rows.min() <= driver_rows.max() < n_styles):
+    if len(driver_rows) != len(driver_ids) or not all(isinstance(d, str) for d in driver_ids) or (styled and len(driver_rows) and not 0 <= driver_rows.min() <= driver_rows.max() < n_styles):
         raise _Damaged("driver ids and style rows do not match")
     dt = _typed(payload, "dt", float)
     if not math.isfinite(dt) or dt <= 0:
         raise _Damaged(f"dt={dt}")
 
-    net = StyleBCNet(n_features=n_in, n_styles=max(n_styles, 0), config=config, with_style=algo == "stylebc")
+    net = StyleBCNet(n_features=n_in, n_styles=max(n_styles, 0), config=config, with_style=styled)
     weights = _typed(payload, "weights", dict)
     net.target.load_state_dict(weights["target"])
     if net.style is not None:

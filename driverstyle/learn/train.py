@@ -262,6 +262,8 @@ def train(table: pd.DataFrame, *, algo: str = "stylebc", n_styles: int | None = 
     config = config if config is not None else TrainConfig()
     if algo not in ALGOS:
         raise DriverstyleError(f"unknown algorithm {algo!r}; choose one of: {', '.join(ALGOS)}")
+    if algo not in ("stylebc", "bc"):
+        raise DriverstyleError(f"{algo} learns in the simulator: use driverstyle.learn.gail.train_adversarial(table, algo={algo!r})")
     if n_styles is not None and (algo != "stylebc" or isinstance(n_styles, bool) or not isinstance(n_styles, int) or n_styles < 1):
         raise DriverstyleError(f"n_styles={n_styles!r}: give a positive number of styles, and only with algo 'stylebc'")
     if n_styles is not None and config.warmup_epochs >= config.epochs:
@@ -375,7 +377,7 @@ def accel_rmse_per_driver(model: StyleBCModel, table: pd.DataFrame) -> dict[str,
     :class:`UnknownDriverError` for a driver it does not know.
     """
     codes, drivers = pd.factorize(table["driver_id"].astype(str), sort=True)
-    index = None if model.algo == "bc" else np.array([model.driver_index(d) for d in drivers], dtype=np.int64)[codes]
+    index = None if not model.uses_styles else np.array([model.driver_index(d) for d in drivers], dtype=np.int64)[codes]
     predicted = model.act(features_from_table(table, history=model.config.history), index)
     error = (predicted - table["accel"].to_numpy(dtype=np.float64)) ** 2
     finite = np.isfinite(error)

@@ -1,0 +1,139 @@
+"""GAIL and InfoGAIL: PPO's advantages, InfoGAIL's posterior, end-to-end training in SUMO, the CLI."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from driverstyle.cli import main
+from driverstyle.envs import CarFollowingEnv
+from driverstyle.generate import generate
+from driverstyle.learn.gail import AdversarialConfig, _Learner, train_adversarial
+from driverstyle.learn.model import TrainConfig, load
+from driverstyle.learn.ppo import PPOConfig, Rollout, advantages
+from driverstyle.learn.train import train
+from driverstyle.table import write_table
+from driverstyle.types import DriverstyleError
+
+TINY = TrainConfig(shared_sizes=(16,), policy_sizes=(16,), epochs=2, seed=0)
+
+
+@pytest.fixture(scope="module")
+def demos():
+    return generate(styles=["aggressive", "keep_speed"], drivers_per_style=1, episodes=2, duration=5.0, seed=0, progress=False).table
+
+
+def test_gae_matches_a_hand_computation():
+    # Two episodes: [r=1, r=2] cut by time (bootstrap V=10 after it), [r=3] ended by a collision.
+    rollout = Rollout(
+        inputs=torch.zeros(3, 1), actions=torch.zeros(3), log_probs=torch.zeros(3),
+        values=torch.tensor([1.0, 2.0, 3.0]), next_values=torch.tensor([2.0, 10.0, 0.0]),
+        episode_end=torch.tensor([False, True, True]),
+    )
+    config = PPOConfig(gamma=0.5, gae_lambda=0.5)
+    adv, returns = advantages(rollout, torch.tensor([1.0, 2.0, 3.0]), config)
+    d1 = 2.0 + 0.5 * 10.0 - 2.0  # the time-cut step bootstraps
+    d0 = 1.0 + 0.5 * 2.0 - 1.0
+    np.testing.assert_allclose(adv.numpy(), [d0 + 0.25 * d1, d1, 3.0 - 3.0], rtol=1e-6)
+    np.testing.assert_allclose(returns.numpy(), adv.numpy() + [1.0, 2.0, 3.0], rtol=1e-6)
+
+
+class _TwoModes(nn.Module):
+    """A constructed policy on [obs, one-hot code]: code 0 brakes, code 1 accelerates (or, with
+    ``ignore_code``, both drive alike), in normalised accel units."""
+
+    def __init__(self, n_features: int, *, ignore_code: bool):
+        super().__init__()
+        self.n_features, self.ignore_code = n_features, ignore_code
+
+    def forward(self, inputs):
+        code = inputs[:, self.n_features :].argmax(dim=1).float()
+        mean = torch.zeros(len(inputs)) if self.ignore_code else 1.5 * code - 0.75
+        return mean, torch.full((len(inputs),), -2.0)
+
+
+@pytest.mark.parametrize("ignore_code", [False, True])
+def test_infogail_posterior_recovers_the_code_of_a_two_mode_policy(demos, ignore_code):
+    adv = AdversarialConfig(n_codes=2, rollout_steps=400, duration=5.0, disc_epochs=5, disc_lr=3e-3, seed=3)
+    env = CarFollowingEnv(duration=adv.duration)
+    try:
+        bc = train(demos, algo="bc", config=TINY, progress=False)
+        with torch.random.fork_rng():
+            torch.manual_seed(0)
+            learner = _Learner(bc=bc, table=demos, algo="infogail", config=TINY, adv=adv, n_codes=2, env=env)
+        learner.actor = _TwoModes(learner.n_features, ignore_code=ignore_code)
+        for iteration in range(4):  # Q learns from rollouts of real SUMO episodes
+            _, extra = learner.collect(adv.rollout_steps, adv.seed if iteration == 0 else None)
+            learner.update_discriminator(learner._disc_inputs(extra["obs_raw"], extra["accel"]), extra["codes"])
+        _, fresh = learner.collect(adv.rollout_steps, None)  # episodes Q has not seen
+        _, stats = learner.rewards(learner._disc_inputs(fresh["obs_raw"], fresh["accel"]), fresh["codes"])
+    finally:
+        env.close()
+    assert len(set(fresh["codes"].tolist())) == 2
+    if ignore_code:
+        assert stats["posterior_acc"] < 0.75  # nothing to recover: about chance
+    else:
+        assert stats["posterior_acc"] > 0.95
+
+
+@pytest.mark.parametrize("algo", ["gail", "infogail"])
+def test_a_few_hundred_steps_end_to_end_give_a_model_that_drives(demos, tmp_path, algo):
+    adv = AdversarialConfig(env_steps=300, rollout_steps=150, duration=5.0, n_codes=2, critic_warmup=1, seed=0)
+    result = train_adversarial(demos, algo=algo, config=TINY, adversarial=adv, progress=False)
+    # Whole episodes of 50 steps (fewer after a collision) until each rollout has its 150.
+    assert 300 <= result.env_steps < 350 and len(result.log) == 2
+    bc = train(demos, algo="bc", config=TINY, progress=False)
+    policy = result.model.net.target if algo == "gail" else result.model.net.style
+    moved = [not torch.equal(a, b) for a, b in zip(policy.shared.parameters(), bc.net.target.shared.parameters())]
+    assert any(moved)  # PPO updated the BC start after the critic's warm-up
+    # The same model format: saved, loaded, driven by the same code as Style BC.
+    from driverstyle.drive import drive
+    from driverstyle.learn.model import save
+
+    save(result.model, tmp_path / "m.pt")
+    model = load(tmp_path / "m.pt")
+    assert model.algo == algo and model.uses_styles == (algo == "infogail")
+    if algo == "infogail":
+        assert model.n_styles == 2 and set(model.driver_rows) <= {0, 1}
+        np.testing.assert_array_equal(model.style_vectors, np.eye(2, dtype=np.float32))
+    rollouts = drive(model, all_drivers=True, episodes=1, duration=3.0, seed=1, progress=False)
+    assert rollouts.table["driver_id"].nunique() == 2 and np.isfinite(rollouts.table["accel"].dropna()).all()
+
+
+def test_same_seed_same_gail_model(demos):
+    adv = AdversarialConfig(env_steps=200, rollout_steps=100, duration=5.0, critic_warmup=0, seed=4)
+    a, b = (train_adversarial(demos, algo="gail", config=TINY, adversarial=adv, progress=False) for _ in range(2))
+    for x, y in zip(a.model.net.parameters(), b.model.net.parameters()):
+        torch.testing.assert_close(x, y, rtol=0, atol=0)
+
+
+def test_bad_settings_raise_typed_errors(demos):
+    with pytest.raises(DriverstyleError, match="history 0"):
+        train_adversarial(demos, algo="gail", config=TrainConfig(history=2), progress=False)
+    with pytest.raises(DriverstyleError, match="choose one of: gail, infogail"):
+        train_adversarial(demos, algo="ppo", progress=False)
+    with pytest.raises(DriverstyleError, match="env_steps=0"):
+        AdversarialConfig(env_steps=0)
+    with pytest.raises(DriverstyleError, match="train_adversarial"):
+        train(demos, algo="gail")
+
+
+def test_cli_trains_infogail_and_rejects_an_unknown_algo(demos, tmp_path, capsys):
+    table = tmp_path / "demos.parquet"
+    write_table(demos, table)
+    out = tmp_path / "m.pt"
+    assert main(["train", str(table), "--algo", "gail", "--styles", "2", "--out", str(out), "--quiet"]) == 2
+    assert "not gail" in capsys.readouterr().err and not out.exists()
+    with pytest.raises(SystemExit) as exit_info:
+        main(["train", str(table), "--algo", "gial", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and len(err.strip().splitlines()) == 1
+    assert "'stylebc', 'bc', 'gail', 'infogail'" in err and not out.exists()
+    args = ["train", str(table), "--algo", "infogail", "--env-steps", "100", "--epochs", "2", "--shared-sizes", "16",
+            "--policy-sizes", "16", "--out", str(out), "--quiet"]
+    assert main(args) == 0
+    printed = capsys.readouterr().out
+    assert "infogail, 2 drivers, 2 latent codes" in printed  # codes default to the table's two styles
+    assert load(out).n_styles == 2
