@@ -52,10 +52,18 @@ class AdversarialConfig:
     duration: float = 20.0  # s, length of a training episode
     scenario: str = DEFAULT_SCENARIO
     n_codes: int = 3  # InfoGAIL: |C|, values of the latent code
-    info_weight: float = 1.0  # InfoGAIL: λ_I, weight of the mutual-information bonus
+    info_weight: float = 2.0  # InfoGAIL: λ_I, weight of the mutual-information bonus
+    # InfoGAIL: std of the initial weights from the one-hot code into the policy's first head layer
+    # (None: torch's default, ±1/√fan_in). Codes must start out driving visibly apart for Q to
+    # find them; measured on the built-in styles (150 000 steps): torch's default left Q at
+    # chance and the three codes within 0.2 m/s of each other; 1.0 gave Q 95 % and three codes
+    # 21–28 m/s apart.
+    code_init_std: float | None = 1.0
     disc_sizes: tuple[int, ...] = (64, 64)  # hidden widths of D and Q (tanh)
-    disc_lr: float = 3e-4  # Adam, D and Q
-    disc_epochs: int = 1  # passes of D and Q over each rollout
+    # Adam, D and Q. Per-step (state, accel) pairs of a BC policy and of the demonstrations overlap
+    # widely; at 3e-4 and one pass per rollout D stayed at chance (0.5) for 100 000 steps.
+    disc_lr: float = 1e-3
+    disc_epochs: int = 3  # passes of D and Q over each rollout
     critic_warmup: int = 1  # first iterations that fit the critic only (the actor is BC-trained, the critic is not)
     ppo: PPOConfig = field(default_factory=PPOConfig)
     seed: int = 0  # seeds the environment's traffic, the codes and the action noise
@@ -64,8 +72,8 @@ class AdversarialConfig:
         bad = [f"{k}={getattr(self, k)!r}" for k in ("env_steps", "rollout_steps", "n_codes", "disc_epochs")
                if not isinstance(getattr(self, k), int) or getattr(self, k) < 1]
         bad += [f"{k}={getattr(self, k)!r}" for k in ("critic_warmup", "seed") if not isinstance(getattr(self, k), int) or getattr(self, k) < 0]
-        if not (self.duration > 0 and self.info_weight >= 0 and self.disc_lr > 0):
-            bad.append(f"duration={self.duration!r} info_weight={self.info_weight!r} disc_lr={self.disc_lr!r}")
+        if not (self.duration > 0 and self.info_weight >= 0 and self.disc_lr > 0) or (self.code_init_std is not None and not self.code_init_std >= 0):
+            bad.append(f"duration={self.duration!r} info_weight={self.info_weight!r} disc_lr={self.disc_lr!r} code_init_std={self.code_init_std!r}")
         if bad:
             raise DriverstyleError(f"invalid GAIL/InfoGAIL configuration: {'; '.join(bad)}")
 
@@ -91,15 +99,21 @@ class _Actor(nn.Module):
         return self.net.style(inputs[:, : self.n_features], inputs[:, self.n_features :])
 
 
-def _infogail_net(bc: StyleBCNet, *, n_features: int, n_codes: int, config: TrainConfig) -> StyleBCNet:
-    """A styled net that acts as ``bc`` whatever the code: BC's layers, zero weights on the code inputs."""
+def _infogail_net(bc: StyleBCNet, *, n_features: int, n_codes: int, config: TrainConfig, code_init_std: float | None) -> StyleBCNet:
+    """A styled net with BC's layers and random weights (std ``code_init_std``) on the code inputs.
+
+    They are not zeroed: a policy that ignores its code is a saddle of the mutual-information
+    bonus (Q learns nothing from it, so nothing rewards using the code); codes that drive apart
+    from the start give Q something to find and the bonus something to keep, while D pulls each
+    code's driving towards the demonstrations."""
     net = StyleBCNet(n_features=n_features, n_styles=n_codes, config=config, with_style=True)
     net.load_state_dict(bc.state_dict(), strict=False)  # the target policy and the normalisation
     net.style.shared.load_state_dict(bc.target.shared.state_dict())
     with torch.no_grad():
         for mine, theirs in zip(net.style.policy, bc.target.policy):
             if isinstance(mine, nn.Linear):
-                mine.weight.zero_()
+                if code_init_std is not None and mine.in_features > theirs.in_features:
+                    mine.weight[:, theirs.in_features :].normal_(0.0, code_init_std)
                 mine.weight[:, : theirs.in_features] = theirs.weight
                 mine.bias.copy_(theirs.bias)
         net.style_table.weight.copy_(torch.eye(n_codes))
@@ -147,7 +161,7 @@ class _Learner:
         self.n_features = bc.n_features
         if n_codes:
             self.config = replace(config, style_dim=n_codes)
-            self.net = _infogail_net(bc.net, n_features=self.n_features, n_codes=n_codes, config=self.config)
+            self.net = _infogail_net(bc.net, n_features=self.n_features, n_codes=n_codes, config=self.config, code_init_std=adv.code_init_std)
         else:
             self.config = config
             self.net = bc.net
