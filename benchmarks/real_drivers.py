@@ -3,8 +3,10 @@
 Each episode is split in time: its first 70 % fits (IDM) or trains (BC, Style BC), its last 30 %
 tests. On the test part, leader replay in SUMO drives each driver's follower from the recorded
 state behind the recorded leader with (a) its own calibrated IDM, (b) one pooled IDM, (c) BC,
-(d) Style BC with its embedding. Printed: median spacing RMSE and NRMSE over drivers, and the share
-of drivers whose replay is collision-free. Then identification: Style BC trained on the first 70 %
+(d) Style BC with its embedding, (e) Style BC with 1 s of observation history, fine-tuned in
+closed loop by a differentiable leader replay of the first 70 % (``driverstyle.learn.finetune``).
+Printed: median spacing RMSE and NRMSE over drivers, and the share of drivers whose replay is
+collision-free. Then identification: Style BC trained on the first 70 %
 ranks the known drivers on the last 30 % (top-1, top-5); and on synthetic demonstrations of 12
 drivers, from one fresh 20-s episode each.
 
@@ -26,6 +28,7 @@ import numpy as np
 import pandas as pd
 
 from driverstyle.calibrate import calibrate
+from driverstyle.learn.finetune import FinetuneConfig, finetune_replay
 from driverstyle.generate import generate
 from driverstyle.identify import identify
 from driverstyle.importers import import_ngsim
@@ -33,6 +36,7 @@ from driverstyle.learn.model import TrainConfig
 from driverstyle.learn.train import train
 from driverstyle.replay import leader_replay, replay_metrics
 
+FINETUNE_HISTORY = 10  # rows (1 s at 0.1 s) of observation history for the fine-tuned Style BC
 DEFAULT_NGSIM = Path(__file__).resolve().parents[2] / "shared/data/ngsim_i80_0400_0415_pairs.parquet"
 
 
@@ -82,20 +86,28 @@ def main() -> None:
         models[algo] = train(fit, algo=algo, config=TrainConfig(seed=0), progress=False)
         timings[f"train {name}"] = time.perf_counter() - t0
         rows.append(summarise(name, replay_metrics(leader_replay(test, model=models[algo], progress=False))))
+    t0 = time.perf_counter()
+    base = train(fit, algo="stylebc", config=TrainConfig(seed=0, history=FINETUNE_HISTORY), progress=False)
+    models["finetuned"] = finetune_replay(base, fit, config=FinetuneConfig(seed=0))
+    timings["train + fine-tune Style BC"] = time.perf_counter() - t0
+    rows.append(summarise("Style BC + replay fine-tune", replay_metrics(leader_replay(test, model=models["finetuned"], progress=False))))
     result = pd.DataFrame(rows).set_index("model")
     print("\nleader replay on the last 30 % of every episode (SUMO)")
     print(result.to_string(float_format=lambda v: f"{v:.3f}"))
-    ratio = result.loc["Style BC", "median spacing RMSE m"] / result.loc["IDM per driver", "median spacing RMSE m"]
-    print(f"\nStyle BC / per-driver IDM median spacing RMSE: {ratio:.2f} (target <= 0.8); "
-          f"reference: pooled IDM 3.18 m mean per pair on held-out pairs")
+    for name in ("Style BC", "Style BC + replay fine-tune"):
+        ratio = result.loc[name, "median spacing RMSE m"] / result.loc["IDM per driver", "median spacing RMSE m"]
+        print(f"{name} / per-driver IDM median spacing RMSE: {ratio:.2f} (target <= 0.8)")
+    print("reference: pooled IDM 3.18 m mean per pair on held-out pairs")
     print("timings: " + ", ".join(f"{k} {v:.0f} s" for k, v in timings.items()))
 
-    ranks = identify(models["stylebc"], test)
     truth = test.groupby("episode_id")["driver_id"].first()
-    top1 = np.mean([r["driver_id"] == truth[r["episode_id"]] for r in ranks])
-    top5 = np.mean([truth[r["episode_id"]] in r["top"] for r in ranks])
-    print(f"\nidentification on NGSIM (last 30 %, {len(ranks)} episodes): top-1 {top1:.0%} (target >= 60%), "
-          f"top-5 {top5:.0%} (target >= 85%)")
+    print()
+    for label, key, method in (("Style BC, NLL", "stylebc", "nll"), ("Style BC, replay", "stylebc", "replay"), ("fine-tuned, replay", "finetuned", "replay")):
+        ranks = identify(models[key], test, method=method)
+        top1 = np.mean([r["driver_id"] == truth[r["episode_id"]] for r in ranks])
+        top5 = np.mean([truth[r["episode_id"]] in r["top"] for r in ranks])
+        print(f"identification on NGSIM ({label}; last 30 %, {len(ranks)} episodes): top-1 {top1:.0%} (target >= 60%), "
+              f"top-5 {top5:.0%} (target >= 85%)")
 
     demos = generate(drivers_per_style=4, episodes=5, duration=20.0, seed=0, progress=False).table
     # The same drivers (drawn from the seed) with a sixth, unseen episode each.

@@ -132,6 +132,7 @@ def main() -> None:
     ap.add_argument("--epochs", type=int, default=None, help="override TrainConfig.epochs")
     ap.add_argument("--algos", default="stylebc,bc", help=f"comma-separated, of: {', '.join(ALGOS)}")
     ap.add_argument("--env-steps", type=int, default=ENV_STEPS, help="gail, infogail: environment-step budget each")
+    ap.add_argument("--adversarial-seed", type=int, default=0, help="gail, infogail: seed of their traffic, codes and action noise")
     ap.add_argument("--quick", action="store_true", help="3 rollouts per driver, skip the unsupervised run")
     args = ap.parse_args()
     algos = [a.strip() for a in args.algos.split(",") if a.strip()]
@@ -155,7 +156,7 @@ def main() -> None:
             models.setdefault(algo, model)
     for algo in algos:
         if algo in ADVERSARIAL_ALGOS:  # once: minutes each
-            result = train_adversarial(fit, algo=algo, config=config, adversarial=AdversarialConfig(env_steps=args.env_steps, seed=0), progress=False)
+            result = train_adversarial(fit, algo=algo, config=config, adversarial=AdversarialConfig(env_steps=args.env_steps, seed=args.adversarial_seed), progress=False)
             models[algo], runs[algo], env_steps[algo] = result.model, [result.seconds], result.env_steps
     times = {algo: float(np.median(r)) for algo, r in runs.items()}
     drivers = models[algos[0]].driver_ids

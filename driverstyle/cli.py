@@ -96,9 +96,16 @@ def _cmd_train(args) -> int:
         print(f"wrote {out}: {model.algo}, {len(model.driver_ids)} drivers, {model.n_styles} latent codes, "
               f"{result.env_steps} environment steps in {result.seconds:.0f} s")
         return 0
+    if args.finetune_replay and args.algo != "stylebc":
+        raise DriverstyleError(f"--finetune-replay fine-tunes a Style BC policy; it does not go with --algo {args.algo}")
     model = train(table, algo=args.algo, n_styles=args.styles, config=config, progress=not args.quiet)
+    if args.finetune_replay:
+        from driverstyle.learn.finetune import FinetuneConfig, finetune_replay
+
+        model = finetune_replay(model, table, config=FinetuneConfig(steps=args.finetune_steps, seed=args.seed))
     save(model, out)
-    print(f"wrote {out}: {model.algo}, {len(model.driver_ids)} drivers, {model.n_styles} style vectors")
+    print(f"wrote {out}: {model.algo}, {len(model.driver_ids)} drivers, {model.n_styles} style vectors"
+          + (f", fine-tuned by leader replay ({args.finetune_steps} steps)" if args.finetune_replay else ""))
     return 0
 
 
@@ -189,7 +196,7 @@ def _cmd_identify(args) -> int:
     from driverstyle.learn.model import load
     from driverstyle.table import read_table
 
-    rows = identify(load(args.model), read_table(args.table))
+    rows = identify(load(args.model), read_table(args.table), method=args.method)
     if args.json:
         print(json.dumps(rows, indent=2))
     else:
@@ -289,6 +296,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--env-steps", type=int, default=None,
                    help="gail, infogail: simulator steps of rollouts, 0.1 s each (default: 100000)")
     p.add_argument("--scenario", default="car_following", help="gail, infogail: the scenario they learn in")
+    p.add_argument("--finetune-replay", action="store_true",
+                   help="stylebc: then fine-tune the style policy in closed loop by a differentiable leader replay "
+                        "of the table (for real drivers; benchmarked with --history 10)")
+    p.add_argument("--finetune-steps", type=int, default=40, help="optimiser steps of --finetune-replay")
     p.add_argument("--style-dim", type=int, default=defaults.style_dim, help="d, length of a style vector")
     p.add_argument("--shared-sizes", type=int, nargs="+", default=list(defaults.shared_sizes), metavar="W",
                    help="widths of the shared layers θ")
@@ -343,6 +354,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("identify", help="which known driver and style each episode of a table resembles")
     p.add_argument("model", help="Style BC model.pt")
     p.add_argument("table", help="trajectory table (.parquet or .csv)")
+    p.add_argument("--method", choices=("nll", "replay"), default="nll",
+                   help="nll: Eq. 6's likelihood of the recorded accel; replay: spacing RMSE of a leader replay under each driver")
     p.add_argument("--json", action="store_true", help="print a JSON list, one object per episode")
     p.set_defaults(func=_cmd_identify)
 

@@ -7,7 +7,6 @@ import pytest
 from driverstyle.generate import generate
 from driverstyle.metrics import episode_stats, group_stats
 from driverstyle.scenario import load_scenario
-from driverstyle.sim.base import run_episode
 from driverstyle.styles import BUILTIN_STYLES
 
 TABLE2 = {  # the paper's Table 2: avg speed m/s, mean gap m, total distance m

@@ -1,0 +1,290 @@
+"""Closed-loop fine-tuning of Style BC by a differentiable leader replay, and replay scoring.
+
+Style BC learns from one-step accelerations, so a small bias of the mean action compounds when
+the policy drives: under leader replay its gap drifts from the record. Here the style policy is
+unrolled in torch over stretches of the training table behind one leader, with the kinematics
+SUMO applies to a speed-controlled follower in :func:`driverstyle.replay.leader_replay`
+(speed mode 0, ``setSpeed`` each step, SUMO's default Euler update):
+
+    v[k+1] = max(0, v[k] + a[k]·dt),   x[k+1] = x[k] + v[k+1]·dt,
+    gap[k+1] = gap[k] + (v_leader[k+1] − v[k+1])·dt,
+
+the leader replaying its recorded speeds, the follower starting from the recorded speed and gap
+with its observation history filled by that first state (as :class:`~driverstyle.drive.PolicyController`
+does). The spacing error of the unrolled gaps against the recorded ones (by default the mean
+over windows of each window's RMSE, so that every window counts alike) is differentiated through
+the whole rollout (backpropagation through time) into the style policy's layers ω_style (and, if
+asked, θ_style and the style vectors C), while a one-step β-NLL term on the recorded
+accelerations keeps the policy a likelihood model of the drivers (what Eq. 6 and ``identify``
+rely on). The defaults were chosen on a held-out time split of the training part of NGSIM I-80
+(first 70 % of each episode's first 70 % to tune, the rest to validate, 3–5 seeds): the
+closed-loop error then generalises; more steps, a tuned C or a tuned θ_style fit the training
+stretches better and the held-out ones worse.
+
+:func:`replay_errors` runs the same rollout without gradients for every episode of a table under
+every known style vector at once: the closed-loop counterpart of Eq. 6's criterion.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass, replace
+from typing import Callable
+
+import numpy as np
+import pandas as pd
+import torch
+
+from driverstyle.learn.model import StyleBCModel, beta_nll
+from driverstyle.learn.observation import features_from_table
+from driverstyle.replay import Segment, replay_segments
+from driverstyle.types import GAP_RANGE, DriverstyleError, UnknownDriverError
+
+__all__ = ["FinetuneConfig", "ReplayBatch", "finetune_replay", "replay_errors", "unroll"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class FinetuneConfig:
+    """Hyper-parameters of the closed-loop fine-tuning."""
+
+    steps: int = 40  # optimiser steps, each over every window of the table (chosen on a validation split: more overfit)
+    window: float = 20.0  # s, length of an unrolled window (truncated backpropagation through time)
+    stride: float = 5.0  # s between the starts of two windows of one stretch
+    min_window: float = 5.0  # s; shorter remainders of a stretch are not windows
+    lr: float = 1e-3  # Adam learning rate of ω_style (and θ_style with train_shared)
+    style_lr: float = 1e-2  # Adam learning rate of the style vectors C
+    train_shared: bool = False  # also fine-tune θ_style (otherwise only ω_style and C move)
+    # Also fine-tune the style vectors C. Off by default: the closed-loop error then corrects the
+    # policy layers shared by all drivers and C stays as Style BC learned it (Eq. 6, identify),
+    # and on a held-out time split of NGSIM I-80 (3 seeds) freezing C generalised as well or better.
+    tune_styles: bool = False
+    window_rmse: bool = True  # mean of the windows' RMSE (each window counts alike; better on a held-out split than pooled squared errors)
+    speed_weight: float = 0.0  # weight of the speed error, m²/(m/s)², next to the spacing error
+    nll_weight: float = 0.1  # weight of the one-step β-NLL on the recorded accel (normalised units)
+    nll_batch: int = 2048  # recorded rows per step for the β-NLL term
+    style_l2: float = 0.0  # weight of the mean squared norm of the used style vectors
+    clip: float = 1.0  # gradient-norm clip
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        bad = []
+        if not (isinstance(self.steps, int) and self.steps >= 0):
+            bad.append(f"steps={self.steps!r}")
+        if not (self.window > 0 and self.stride > 0 and 0 < self.min_window <= self.window):
+            bad.append(f"window={self.window!r} stride={self.stride!r} min_window={self.min_window!r}")
+        if not (self.lr > 0 and self.style_lr > 0 and self.clip > 0):
+            bad.append(f"lr={self.lr!r} style_lr={self.style_lr!r} clip={self.clip!r}")
+        if min(self.speed_weight, self.nll_weight, self.style_l2) < 0 or not (isinstance(self.nll_batch, int) and self.nll_batch > 0):
+            bad.append(f"speed_weight={self.speed_weight!r} nll_weight={self.nll_weight!r} nll_batch={self.nll_batch!r} style_l2={self.style_l2!r}")
+        if bad:
+            raise DriverstyleError(f"invalid fine-tuning configuration: {'; '.join(bad)}")
+
+
+@dataclass(frozen=True, eq=False)
+class ReplayBatch:
+    """Stretches behind one leader, padded to one length T (the last value repeats past the end)."""
+
+    speed: torch.Tensor  # (B, T) m/s, recorded follower speed
+    gap: torch.Tensor  # (B, T) m, recorded gap
+    leader_speed: torch.Tensor  # (B, T) m/s, recorded leader speed
+    mask: torch.Tensor  # (B, T) bool: the rows leader replay compares (all but a stretch's last)
+    item: np.ndarray  # (B,) int, which input (segment) each row comes from
+
+    @classmethod
+    def from_arrays(cls, arrays: list[tuple[np.ndarray, np.ndarray, np.ndarray]], item: np.ndarray | None = None) -> "ReplayBatch":
+        """``arrays``: (speed, gap, leader_speed) of every stretch, each at least 2 rows."""
+        if not arrays:
+            raise DriverstyleError("no stretch behind one leader to replay")
+        length = max(len(s) for s, _, _ in arrays)
+        pad = lambda x: np.pad(np.asarray(x, dtype=np.float64), (0, length - len(x)), mode="edge")  # noqa: E731
+        mask = np.zeros((len(arrays), length), dtype=bool)
+        for i, (s, _, _) in enumerate(arrays):
+            mask[i, : len(s) - 1] = True
+        as_t = lambda k: torch.as_tensor(np.stack([pad(a[k]) for a in arrays]), dtype=torch.float32)  # noqa: E731
+        return cls(as_t(0), as_t(1), as_t(2), torch.as_tensor(mask), np.arange(len(arrays)) if item is None else np.asarray(item))
+
+    def take(self, rows: torch.Tensor) -> "ReplayBatch":
+        return ReplayBatch(self.speed[rows], self.gap[rows], self.leader_speed[rows], self.mask[rows], self.item[rows.numpy()])
+
+
+def _features(speed: torch.Tensor, gap: torch.Tensor, leader_speed: torch.Tensor) -> torch.Tensor:
+    """Torch twin of :func:`~driverstyle.learn.observation.features_from_arrays` for one row per
+    vehicle (a replayed leader always exists; beyond GAP_RANGE it reads as none)."""
+    has_leader = gap <= GAP_RANGE
+    return torch.stack([
+        speed,
+        torch.where(has_leader, gap, torch.full_like(gap, GAP_RANGE)),
+        torch.where(has_leader, leader_speed - speed, torch.zeros_like(gap)),
+        has_leader.to(speed.dtype),
+    ], dim=-1)
+
+
+def unroll(model: StyleBCModel, vectors: torch.Tensor, batch: ReplayBatch, *, dt: float | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Leader replay of ``batch`` in torch, each row driven by the style policy with its row of
+    ``vectors`` (B×d style vectors). Returns the simulated (speed m/s, gap m), both (B, T), the
+    first column the recorded initial state. Differentiable in the policy and the vectors."""
+    net = model.net
+    if net.style is None:
+        raise DriverstyleError("closed-loop replay needs a Style BC model (this one is bc)")
+    dt = model.dt if dt is None else dt
+    history = int(model.config.history)
+    speed, gap = batch.speed[:, 0], batch.gap[:, 0]
+    past = [_features(speed, gap, batch.leader_speed[:, 0])] * (history + 1)
+    speeds, gaps = [speed], [gap]
+    for k in range(batch.speed.shape[1] - 1):
+        obs = torch.cat(past, dim=-1)
+        mean, _ = net.style(net.normalise_obs(obs), vectors)
+        accel = mean * net.act_std + net.act_mean
+        speed = torch.relu(speed + accel * dt)
+        gap = gap + (batch.leader_speed[:, k + 1] - speed) * dt
+        speeds.append(speed)
+        gaps.append(gap)
+        if history:
+            past = [_features(speed, gap, batch.leader_speed[:, k + 1]), *past[:-1]]
+        else:
+            past = [_features(speed, gap, batch.leader_speed[:, k + 1])]
+    return torch.stack(speeds, dim=1), torch.stack(gaps, dim=1)
+
+
+def _windows(segments: list[Segment], *, window: float, stride: float, min_window: float) -> tuple[list, np.ndarray]:
+    """Windows of ``window`` s starting every ``stride`` s in every segment (the remainder of a
+    segment when it is at least ``min_window`` s long); and the segment of each window."""
+    arrays, which = [], []
+    for i, seg in enumerate(segments):
+        n, w, s, m = len(seg.speed), int(round(window / seg.dt)), max(1, int(round(stride / seg.dt))), int(round(min_window / seg.dt))
+        for start in range(0, max(1, n - m), s):
+            stop = min(n, start + w + 1)
+            if stop - start - 1 < m and start > 0:
+                break
+            arrays.append((seg.speed[start:stop], seg.gap[start:stop], seg.leader_speed[start:stop]))
+            which.append(i)
+            if stop == n:
+                break
+    return arrays, np.asarray(which, dtype=np.int64)
+
+
+def _driver_rows(model: StyleBCModel, driver_ids) -> torch.Tensor:
+    return torch.as_tensor(model.driver_rows[[model.driver_index(d) for d in driver_ids]], dtype=torch.int64)
+
+
+def finetune_replay(model: StyleBCModel, table: pd.DataFrame, *, config: FinetuneConfig | None = None, progress: bool = False, on_step: Callable[[int, StyleBCModel], None] | None = None) -> StyleBCModel:
+    """A copy of the Style BC ``model`` whose style policy and style vectors are fine-tuned so that
+    leader replay of ``table`` (validated; the drivers must be known to the model) follows the
+    recorded gaps. The target policy (the BC baseline) is left as it was. Seeded by ``config.seed``.
+
+    ``on_step(step, model)``, when given, is called after every optimiser step with the model
+    being tuned (e.g. to follow a validation error); it must not change the model."""
+    config = config if config is not None else FinetuneConfig()
+    if model.algo != "stylebc":
+        raise DriverstyleError(f"replay fine-tuning needs a Style BC model (this one is {model.algo})")
+    unknown = sorted(set(table["driver_id"].astype(str)) - set(model.driver_ids))
+    if unknown:
+        raise UnknownDriverError(f"the model does not know driver(s) {', '.join(unknown[:5])}: fine-tune on the drivers it was trained on")
+    segments = [s for s in replay_segments(table) if abs(s.dt - model.dt) < 1e-9]
+    if not segments:
+        raise DriverstyleError(f"no stretch of the table follows one leader for 5 s or more at dt = {model.dt} s: nothing to fine-tune on")
+    arrays, which = _windows(segments, window=config.window, stride=config.stride, min_window=config.min_window)
+    batch = ReplayBatch.from_arrays(arrays)
+    window_rows = _driver_rows(model, [segments[i].driver_id for i in which])
+
+    # The recorded rows for the likelihood anchor, with each row's driver.
+    accel = table["accel"].to_numpy(dtype=np.float64)
+    keep = np.isfinite(accel)
+    obs_all = torch.as_tensor(features_from_table(table, history=model.config.history)[keep])
+    rows_all = _driver_rows(model, table["driver_id"].astype(str).to_numpy()[keep])
+
+    net = copy.deepcopy(model.net)
+    tuned = replace(model, net=net)
+    act_all = (torch.as_tensor(accel[keep], dtype=torch.float32) - net.act_mean) / net.act_std
+    obs_all = net.normalise_obs(obs_all)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(config.seed)
+            generator = torch.Generator().manual_seed(config.seed)
+            net.train()
+            net.style.shared.requires_grad_(config.train_shared)
+            params = list(net.style.policy.parameters()) + (list(net.style.shared.parameters()) if config.train_shared else [])
+            net.style_table.requires_grad_(config.tune_styles)
+            styles = list(net.style_table.parameters()) if config.tune_styles else []
+            opt = torch.optim.Adam([{"params": params, "lr": config.lr}, {"params": styles, "lr": config.style_lr}])
+            n_valid = batch.mask.sum()
+            for step in range(config.steps):
+                lr_scale = 0.5 * (1.0 + math.cos(math.pi * step / max(1, config.steps)))
+                opt.param_groups[0]["lr"], opt.param_groups[1]["lr"] = config.lr * lr_scale, config.style_lr * lr_scale
+                vectors = net.style_table(window_rows)
+                speed, gap = unroll(tuned, vectors, batch)
+                err = ((gap - batch.gap) ** 2 + config.speed_weight * (speed - batch.speed) ** 2) * batch.mask
+                if config.window_rmse:
+                    loss = torch.sqrt(err.sum(dim=1) / batch.mask.sum(dim=1) + 1e-6).mean()
+                else:
+                    loss = err.sum() / n_valid
+                if config.nll_weight > 0:
+                    idx = torch.randint(len(obs_all), (min(config.nll_batch, len(obs_all)),), generator=generator)
+                    mean, log_std = net.style(obs_all[idx], net.style_table(rows_all[idx]))
+                    loss = loss + config.nll_weight * beta_nll(mean, log_std, act_all[idx], model.config.nll_beta).mean()
+                if config.style_l2 > 0:
+                    loss = loss + config.style_l2 * (net.style_table.weight**2).sum(dim=1).mean()
+                opt.zero_grad()
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_([*params, *styles], config.clip)
+                opt.step()
+                if on_step is not None:
+                    net.eval()
+                    on_step(step, tuned)
+                    net.train()
+                if progress and (step % 10 == 0 or step == config.steps - 1):
+                    print(f"fine-tune step {step}: loss {loss.item():.4f}, spacing RMSE {math.sqrt((err.sum() / n_valid).item()):.3f} m", flush=True)
+            net.style.shared.requires_grad_(False)
+            net.style_table.requires_grad_(True)
+    finally:
+        torch.set_num_threads(threads)
+    net.eval()
+    return tuned
+
+
+def replay_errors(model: StyleBCModel, table: pd.DataFrame, *, chunk: int = 8192) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Leader replay (in torch, SUMO's kinematics) of every episode of ``table`` under every
+    known driver's style vector. Returns the spacing RMSE (m) and the speed RMSE (m/s) over all
+    replayed rows of each episode, indexed by (driver_id, episode_id), one column per driver of
+    ``model.driver_ids``; NaN for an episode without a stretch behind one leader of 5 s or more.
+    Unlike SUMO, a rollout that collides goes on (the gap turns negative) and keeps counting."""
+    if model.algo != "stylebc":
+        raise DriverstyleError(f"replay scoring needs a Style BC model (this one is {model.algo})")
+    keys = table[["driver_id", "episode_id"]].astype(str).drop_duplicates()
+    index = pd.MultiIndex.from_frame(keys)
+    n_drivers = len(model.driver_ids)
+    spacing = np.full((len(index), n_drivers), np.nan)
+    speed_err = np.full((len(index), n_drivers), np.nan)
+    segments = [s for s in replay_segments(table) if abs(s.dt - model.dt) < 1e-9]
+    if not segments:
+        return pd.DataFrame(spacing, index=index, columns=model.driver_ids), pd.DataFrame(speed_err, index=index, columns=model.driver_ids)
+    position = {k: i for i, k in enumerate(index)}
+    seg_episode = np.array([position[(s.driver_id, s.episode_id)] for s in segments])
+    batch = ReplayBatch.from_arrays([(s.speed, s.gap, s.leader_speed) for s in segments])
+    vectors = model.net.style_table.weight.detach()[torch.as_tensor(model.driver_rows)]
+    n_seg = len(segments)
+    sums = np.zeros((2, n_seg, n_drivers))
+    counts = batch.mask.sum(dim=1).numpy()
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with torch.no_grad():
+            pairs = np.stack(np.meshgrid(np.arange(n_seg), np.arange(n_drivers), indexing="ij"), axis=-1).reshape(-1, 2)
+            for lo in range(0, len(pairs), chunk):
+                part = pairs[lo : lo + chunk]
+                sub = batch.take(torch.as_tensor(part[:, 0]))
+                v, g = unroll(model, vectors[torch.as_tensor(part[:, 1])], sub)
+                sums[0, part[:, 0], part[:, 1]] = (((g - sub.gap) ** 2) * sub.mask).sum(dim=1).numpy()
+                sums[1, part[:, 0], part[:, 1]] = (((v - sub.speed) ** 2) * sub.mask).sum(dim=1).numpy()
+    finally:
+        torch.set_num_threads(threads)
+    total = np.zeros((2, len(index), n_drivers))
+    np.add.at(total, (slice(None), seg_episode), sums)
+    rows = np.bincount(seg_episode, weights=counts, minlength=len(index))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        spacing, speed_err = np.sqrt(total / rows[None, :, None])
+    spacing[rows == 0], speed_err[rows == 0] = np.nan, np.nan
+    return pd.DataFrame(spacing, index=index, columns=model.driver_ids), pd.DataFrame(speed_err, index=index, columns=model.driver_ids)
