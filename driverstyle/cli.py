@@ -80,10 +80,15 @@ def _cmd_train(args) -> int:
     # Eq. 6 warm-up epochs only matter with --styles; keep them below a short --epochs.
     overrides["warmup_epochs"] = max(0, min(TrainConfig().warmup_epochs, args.epochs - 1))
     config = replace(TrainConfig(), **overrides)
-    if args.algo in ("gail", "infogail"):
+    adversarial_algo = args.algo in ("gail", "infogail")
+    if args.finetune_replay and args.algo != "stylebc":
+        raise DriverstyleError(f"--finetune-replay fine-tunes a Style BC policy; it does not go with --algo {args.algo}")
+    if not adversarial_algo and (args.env_steps is not None or args.scenario is not None):
+        raise DriverstyleError(f"--env-steps and --scenario set the simulator that gail and infogail learn in; {args.algo} learns from the table alone")
+    if adversarial_algo:
         from driverstyle.learn.gail import AdversarialConfig, train_adversarial
 
-        adversarial = {"scenario": args.scenario, "seed": args.seed}
+        adversarial = {"scenario": args.scenario or "car_following", "seed": args.seed}
         if args.env_steps is not None:
             adversarial["env_steps"] = args.env_steps
         if args.algo == "infogail":
@@ -93,11 +98,9 @@ def _cmd_train(args) -> int:
         result = train_adversarial(table, algo=args.algo, config=config, adversarial=AdversarialConfig(**adversarial), progress=not args.quiet)
         model = result.model
         save(model, out)
-        print(f"wrote {out}: {model.algo}, {len(model.driver_ids)} drivers, {model.n_styles} latent codes, "
-              f"{result.env_steps} environment steps in {result.seconds:.0f} s")
+        codes = f"{model.n_styles} latent codes, " if model.uses_styles else ""
+        print(f"wrote {out}: {model.algo}, {len(model.driver_ids)} drivers, {codes}{result.env_steps} environment steps in {result.seconds:.0f} s")
         return 0
-    if args.finetune_replay and args.algo != "stylebc":
-        raise DriverstyleError(f"--finetune-replay fine-tunes a Style BC policy; it does not go with --algo {args.algo}")
     model = train(table, algo=args.algo, n_styles=args.styles, config=config, progress=not args.quiet)
     if args.finetune_replay:
         from driverstyle.learn.finetune import FinetuneConfig, finetune_replay
@@ -294,8 +297,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="stylebc: N style vectors chosen per episode by Eq. 6, instead of one per driver id; "
                         "infogail: N latent codes (default: the styles the table names)")
     p.add_argument("--env-steps", type=int, default=None,
-                   help="gail, infogail: simulator steps of rollouts, 0.1 s each (default: 100000)")
-    p.add_argument("--scenario", default="car_following", help="gail, infogail: the scenario they learn in")
+                   help="gail, infogail: simulator steps of rollouts, 0.1 s each, more than 2000 (default: 100000)")
+    p.add_argument("--scenario", default=None, help="gail, infogail: the scenario they learn in (default: car_following)")
     p.add_argument("--finetune-replay", action="store_true",
                    help="stylebc: then fine-tune the style policy in closed loop by a differentiable leader replay "
                         "of the table (for real drivers; benchmarked with --history 10)")

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 import torch
@@ -131,9 +133,17 @@ def test_cli_trains_infogail_and_rejects_an_unknown_algo(demos, tmp_path, capsys
     err = capsys.readouterr().err
     assert exit_info.value.code == 2 and len(err.strip().splitlines()) == 1
     assert "'stylebc', 'bc', 'gail', 'infogail'" in err and not out.exists()
-    args = ["train", str(table), "--algo", "infogail", "--env-steps", "100", "--epochs", "2", "--shared-sizes", "16",
+    for wrong, message in ((["--algo", "bc", "--env-steps", "5000"], "learns from the table alone"),
+                           (["--algo", "gail", "--finetune-replay"], "does not go with --algo gail"),
+                           (["--algo", "gail", "--env-steps", "1500"], "leaves no PPO update")):
+        assert main(["train", str(table), *wrong, "--out", str(out), "--quiet"]) == 2
+        err = capsys.readouterr().err
+        assert message in err and len(err.strip().splitlines()) == 1 and not out.exists()
+    args = ["train", str(table), "--algo", "infogail", "--env-steps", "2200", "--epochs", "2", "--shared-sizes", "16",
             "--policy-sizes", "16", "--out", str(out), "--quiet"]
     assert main(args) == 0
     printed = capsys.readouterr().out
-    assert "infogail, 2 drivers, 2 latent codes" in printed  # codes default to the table's two styles
+    # Codes default to the table's two styles; whole episodes (shorter after a collision) past the budget.
+    steps = re.search(r"infogail, 2 drivers, 2 latent codes, (\d+) environment steps", printed)
+    assert steps and 2200 <= int(steps.group(1)) < 2400
     assert load(out).n_styles == 2

@@ -8,8 +8,8 @@ as the policy optimiser, starting from a BC policy as InfoGAIL does:
    drawn uniformly per episode, fed to the policy as a one-hot vector);
 3. reward r = −log(1 − D(s, a)) (GAIL's cost log D_policy, as a reward), plus for InfoGAIL the
    mutual-information bonus λ_I·(log Q(c | s, a) + log |C|) (the variational lower bound; the
-   constant log |C| makes an uninformative posterior cost nothing, so the bonus never rewards
-   ending an episode early), from D and Q as they stand;
+   constant log |C| makes an uninformative posterior cost nothing, so the bonus does not, on
+   average, reward ending an episode early), from D and Q as they stand;
 4. the discriminator D(s, a) learns demonstrations (label 1) from the rollout (label 0);
    InfoGAIL's posterior Q(c | s, a) learns the rollout's codes from its states and actions;
 5. a PPO update of the policy on the rewards of step 3.
@@ -36,7 +36,7 @@ from tqdm.auto import tqdm
 from driverstyle.envs import CarFollowingEnv
 from driverstyle.learn.model import StyleBCModel, StyleBCNet, TrainConfig, mlp
 from driverstyle.learn.ppo import PPO, Critic, PPOConfig, Rollout, gaussian_log_prob
-from driverstyle.learn.train import TrainingData, _seeded, train
+from driverstyle.learn.train import TrainingData, _seeded, _time_step, train
 from driverstyle.scenario import DEFAULT_SCENARIO
 from driverstyle.types import DriverstyleError
 
@@ -69,10 +69,19 @@ class AdversarialConfig:
     seed: int = 0  # seeds the environment's traffic, the codes and the action noise
 
     def __post_init__(self) -> None:
-        bad = [f"{k}={getattr(self, k)!r}" for k in ("env_steps", "rollout_steps", "n_codes", "disc_epochs")
-               if not isinstance(getattr(self, k), int) or getattr(self, k) < 1]
-        bad += [f"{k}={getattr(self, k)!r}" for k in ("critic_warmup", "seed") if not isinstance(getattr(self, k), int) or getattr(self, k) < 0]
-        if not (self.duration > 0 and self.info_weight >= 0 and self.disc_lr > 0) or (self.code_init_std is not None and not self.code_init_std >= 0):
+        whole = lambda k, low: isinstance(getattr(self, k), int) and not isinstance(getattr(self, k), bool) and getattr(self, k) >= low  # noqa: E731
+        bad = [f"{k}={getattr(self, k)!r}" for k in ("env_steps", "rollout_steps", "disc_epochs") if not whole(k, 1)]
+        bad += [f"{k}={getattr(self, k)!r}" for k in ("critic_warmup", "seed") if not whole(k, 0)]
+        if not whole("n_codes", 2):
+            bad.append(f"n_codes={self.n_codes!r} (InfoGAIL needs at least 2 codes)")
+        if not self.disc_sizes or not all(isinstance(w, int) and w > 0 for w in self.disc_sizes):
+            bad.append(f"disc_sizes={self.disc_sizes!r}")
+        if not (isinstance(self.ppo.minibatch, int) and self.ppo.minibatch > 1 and self.ppo.epochs >= 1):
+            bad.append(f"ppo.minibatch={self.ppo.minibatch!r} ppo.epochs={self.ppo.epochs!r}")
+        if not bad and self.env_steps <= self.critic_warmup * self.rollout_steps:
+            bad.append(f"env_steps={self.env_steps} leaves no PPO update after the critic's warm-up of {self.critic_warmup} × {self.rollout_steps} steps; "
+                       f"give more than {self.critic_warmup * self.rollout_steps}")
+        if not (self.duration > 0 and self.info_weight >= 0 and self.disc_lr > 0) or (self.code_init_std is not None and not self.code_init_std > 0):
             bad.append(f"duration={self.duration!r} info_weight={self.info_weight!r} disc_lr={self.disc_lr!r} code_init_std={self.code_init_std!r}")
         if bad:
             raise DriverstyleError(f"invalid GAIL/InfoGAIL configuration: {'; '.join(bad)}")
@@ -140,9 +149,10 @@ def train_adversarial(
     started = time.perf_counter()
     env = CarFollowingEnv(scenario=adv.scenario, duration=adv.duration)
     try:
+        dt = _time_step(table)
+        if abs(dt - env.scenario.step_length) > 1e-9:
+            raise DriverstyleError(f"the table steps {dt} s but scenario {env.scenario.name} steps {env.scenario.step_length} s; {algo} learns in that scenario")
         bc = train(table, algo="bc", config=config, progress=progress)
-        if abs(bc.dt - env.scenario.step_length) > 1e-9:
-            raise DriverstyleError(f"the table steps {bc.dt} s but scenario {env.scenario.name} steps {env.scenario.step_length} s; {algo} learns in that scenario")
         n_codes = adv.n_codes if algo == "infogail" else 0
         with _seeded(adv.seed):
             learner = _Learner(bc=bc, table=table, algo=algo, config=config, adv=adv, n_codes=n_codes, env=env)
@@ -170,7 +180,7 @@ class _Learner:
         self.generator = torch.Generator().manual_seed(adv.seed)
         self.critic = Critic(self.n_features + n_codes)
         self.ppo = PPO(actor=self.actor, critic=self.critic, config=adv.ppo, generator=self.generator)
-        # D and Q see the normalised observation and the normalised acceleration applied.
+        # D and Q see the normalised observation and the normalised acceleration executed.
         self.disc = mlp(self.n_features + 1, (*adv.disc_sizes, 1), activate_last=False)
         self.posterior = mlp(self.n_features + 1, (*adv.disc_sizes, n_codes), activate_last=False) if n_codes else None
         heads = [*self.disc.parameters(), *([] if self.posterior is None else self.posterior.parameters())]
@@ -178,6 +188,8 @@ class _Learner:
         data = TrainingData.from_table(table, history=0)
         self.data = data
         self.expert = self._disc_inputs(torch.as_tensor(data.obs), torch.as_tensor(data.act))
+        # A fixed random sample of the demonstrations (every driver) to report D's view of them.
+        self.expert_probe = self.expert[torch.randperm(len(self.expert), generator=self.generator)[:4096]]
         self.reward_scale: float | None = None  # running std of the discounted return
 
     def _disc_inputs(self, obs_raw: torch.Tensor, accel: torch.Tensor) -> torch.Tensor:
@@ -194,7 +206,8 @@ class _Learner:
     def collect(self, min_steps: int, first_seed: int | None) -> tuple[Rollout, dict]:
         """Whole episodes of the current policy, at least ``min_steps`` steps."""
         env, net = self.env, self.net
-        steps: list[tuple] = []  # (inputs, u, log_prob, raw obs, applied accel m/s², code) per step
+        steps: list[tuple] = []  # (inputs, u, log_prob, raw obs, executed accel m/s², code) per step
+        dt = env.scenario.step_length
         ends: list[bool] = []
         final_values: dict[int, torch.Tensor] = {}  # step index → V of the obs after it, where an episode was cut short by time
         collisions = episodes = 0
@@ -208,7 +221,10 @@ class _Learner:
                 u = mean + log_std.exp() * torch.randn(mean.shape, generator=self.generator)
                 accel = float(u * net.act_std + net.act_mean)
                 next_obs, _, terminated, truncated, info = env.step(env.to_action(accel))
-                steps.append((x[0], u[0], gaussian_log_prob(mean, log_std, u)[0], obs, info["accel"], code))
+                # The table's accel is the executed one, (v' − v)/dt: not the command, which SUMO
+                # clips (and which a vehicle at rest cannot carry out by braking).
+                executed = (float(next_obs[0]) - float(obs[0])) / dt
+                steps.append((x[0], u[0], gaussian_log_prob(mean, log_std, u)[0], obs, executed, code))
                 done = terminated or truncated
                 ends.append(done)
                 obs, x = next_obs, self._inputs(next_obs, code)
@@ -216,7 +232,7 @@ class _Learner:
                 final_values[len(steps) - 1] = self.critic(x)[0]
             collisions += int(terminated)
             episodes += 1
-        inputs, actions, log_probs, obs_raw, applied, codes = zip(*steps)
+        inputs, actions, log_probs, obs_raw, executed, codes = zip(*steps)
         inputs = torch.stack(inputs)
         values = self.critic(inputs)
         next_values = torch.cat([values[1:], torch.zeros(1)])
@@ -226,7 +242,7 @@ class _Learner:
             next_values[i] = v
         rollout = Rollout(inputs=inputs, actions=torch.stack(actions), log_probs=torch.stack(log_probs),
                           values=values, next_values=next_values, episode_end=end)
-        extra = {"obs_raw": torch.as_tensor(np.array(obs_raw)), "accel": torch.tensor(applied, dtype=torch.float32),
+        extra = {"obs_raw": torch.as_tensor(np.array(obs_raw)), "accel": torch.tensor(executed, dtype=torch.float32),
                  "codes": torch.tensor(codes), "episodes": episodes, "collisions": collisions}
         return rollout, extra
 
@@ -249,7 +265,7 @@ class _Learner:
     def rewards(self, policy_in: torch.Tensor, codes: torch.Tensor) -> tuple[torch.Tensor, dict]:
         logits = self.disc(policy_in).squeeze(-1)
         reward = F.softplus(logits)  # −log(1 − D), D = sigmoid(logit)
-        stats = {"disc_policy": float(torch.sigmoid(logits).mean()), "disc_expert": float(torch.sigmoid(self.disc(self.expert[:4096]).squeeze(-1)).mean())}
+        stats = {"disc_policy": float(torch.sigmoid(logits).mean()), "disc_expert": float(torch.sigmoid(self.disc(self.expert_probe).squeeze(-1)).mean())}
         if self.posterior is not None:
             log_q = F.log_softmax(self.posterior(policy_in), dim=1)
             reward = reward + self.adv.info_weight * (log_q.gather(1, codes[:, None]).squeeze(1) + math.log(self.n_codes))

@@ -278,7 +278,7 @@ class StyleBCModel:
         """Accelerations (m/s², float64, one per row of ``features``) in one forward pass.
 
         ``driver_index`` (per row, or one for all) picks each vehicle's driver; None, or a model
-        without styles (bc, gail), uses the style-free target policy. The mean action unless ``sample``, which draws
+        without styles (bc, gail), uses the style-free target policy (for infogail: its BC start). The mean action unless ``sample``, which draws
         from the policy's Gaussian with ``rng``.
         """
         obs = np.asarray(features, dtype=np.float32)

@@ -88,6 +88,15 @@ class PPO:
              {"params": critic.parameters(), "lr": config.critic_lr}], eps=1e-5
         )
 
+    def _minibatches(self, n: int) -> list[torch.Tensor]:
+        """A fresh random split of n steps; a remainder under half a minibatch joins the one
+        before (a rollout cut short by a collision is not a multiple of the size), so no step
+        rests on a handful of samples."""
+        chunks = list(torch.randperm(n, generator=self.generator).split(self.config.minibatch))
+        if len(chunks) > 1 and 2 * len(chunks[-1]) < self.config.minibatch:
+            chunks[-2:] = [torch.cat(chunks[-2:])]
+        return chunks
+
     def update(self, rollout: Rollout, rewards: torch.Tensor, *, train_actor: bool = True) -> dict[str, float]:
         """PPO epochs over one rollout; ``train_actor`` False fits the critic only (a warm-up for
         a critic that starts from nothing next to a BC-trained actor)."""
@@ -97,7 +106,7 @@ class PPO:
         stats = {"approx_kl": 0.0, "clip_fraction": 0.0, "value_loss": 0.0, "epochs": 0}
         for _ in range(cfg.epochs):
             kls = []
-            for idx in torch.randperm(n, generator=self.generator).split(cfg.minibatch):
+            for idx in self._minibatches(n):
                 mean, log_std = self.actor(rollout.inputs[idx])
                 log_ratio = gaussian_log_prob(mean, log_std, rollout.actions[idx]) - rollout.log_probs[idx]
                 ratio = log_ratio.exp()
