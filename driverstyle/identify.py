@@ -26,8 +26,8 @@ METHODS: tuple[str, ...] = ("nll", "replay")
 
 def identify(model, table: pd.DataFrame, *, method: str = "nll") -> list[dict]:
     """One object per episode: ``episode_id, driver_id, style, score, top`` (DESIGN.md)."""
-    if model.algo != "stylebc":
-        raise DriverstyleError(f"identify needs a Style BC model (this one is {model.algo}); train with --algo stylebc")
+    if not model.uses_styles:  # Style BC's vectors, or InfoGAIL's codes
+        raise DriverstyleError(f"identify needs a model with style vectors (this one is {model.algo}); train with --algo stylebc")
     if method not in METHODS:
         raise DriverstyleError(f"unknown identification method {method!r}; choose one of: {', '.join(METHODS)}")
     errors = model.episode_errors(table)  # (driver_id, episode_id) × rows of C

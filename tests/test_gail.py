@@ -100,6 +100,11 @@ def test_a_few_hundred_steps_end_to_end_give_a_model_that_drives(demos, tmp_path
     if algo == "infogail":
         assert model.n_styles == 2 and set(model.driver_rows) <= {0, 1}
         np.testing.assert_array_equal(model.style_vectors, np.eye(2, dtype=np.float32))
+        from driverstyle.identify import identify
+
+        for method in ("nll", "replay"):  # InfoGAIL's codes identify as Style BC's vectors do
+            ranks = identify(model, demos, method=method)
+            assert len(ranks) == 4 and all(r["driver_id"] in model.driver_ids and len(r["top"]) == 2 for r in ranks)
     rollouts = drive(model, all_drivers=True, episodes=1, duration=3.0, seed=1, progress=False)
     assert rollouts.table["driver_id"].nunique() == 2 and np.isfinite(rollouts.table["accel"].dropna()).all()
 

@@ -251,8 +251,8 @@ def replay_errors(model: StyleBCModel, table: pd.DataFrame, *, chunk: int = 8192
     replayed rows of each episode, indexed by (driver_id, episode_id), one column per driver of
     ``model.driver_ids``; NaN for an episode without a stretch behind one leader of 5 s or more.
     Unlike SUMO, a rollout that collides goes on (the gap turns negative) and keeps counting."""
-    if model.algo != "stylebc":
-        raise DriverstyleError(f"replay scoring needs a Style BC model (this one is {model.algo})")
+    if not model.uses_styles:
+        raise DriverstyleError(f"replay scoring needs a model with style vectors (this one is {model.algo})")
     keys = table[["driver_id", "episode_id"]].astype(str).drop_duplicates()
     index = pd.MultiIndex.from_frame(keys)
     n_drivers = len(model.driver_ids)
