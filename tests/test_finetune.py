@@ -93,6 +93,8 @@ def test_bad_input_is_refused(demos, model):
     bc = train(demos, algo="bc", config=TrainConfig(**SMALL), progress=False)
     with pytest.raises(DriverstyleError, match="Style BC"):
         finetune_replay(bc, demos)
+    with pytest.raises(DriverstyleError, match="needs a model with style vectors"):
+        identify(bc, demos)
     with pytest.raises(DriverstyleError, match="does not know"):
         finetune_replay(model, demos.assign(driver_id="stranger"))
 
