@@ -135,7 +135,7 @@ def main() -> None:
     ap.add_argument("--adversarial-seed", type=int, default=0, help="gail, infogail: seed of their traffic, codes and action noise")
     ap.add_argument("--quick", action="store_true", help="3 rollouts per driver, skip the unsupervised run")
     args = ap.parse_args()
-    algos = [a.strip() for a in args.algos.split(",") if a.strip()]
+    algos = list(dict.fromkeys(a.strip() for a in args.algos.split(",") if a.strip()))  # in order, once each
     unknown = [a for a in algos if a not in ALGOS]
     if unknown or not algos:
         ap.error(f"--algos: unknown {', '.join(unknown) or '(none given)'}; choose from {', '.join(ALGOS)}")
@@ -188,7 +188,7 @@ def main() -> None:
         n_styles = sum(v > 0.5 for v in r["styles"].values())
         shares = ", ".join(f"{s} {v:.0%}" for s, v in r["styles"].items())
         rate = f"{len(fit) * config.epochs / times[algo]:.0f} rows/s" if algo in table_algos else f"{r['env_steps']:,} environment steps"
-        print(f"\n{algo}: styles reproduced {n_styles}/3 ({shares}); driver identity {r['identity']:.0%}; "
+        print(f"\n{algo}: styles reproduced {n_styles}/{len(r['styles'])} ({shares}); driver identity {r['identity']:.0%}; "
               f"collisions {r['collisions']} in {r['rollouts']} rollouts; held-out open-loop accel RMSE {r['rmse']:.4f} m/s²; "
               f"training {times[algo]:.1f} s{', median of 3' if algo in table_algos else ''} ({rate})")
     print("\nthe paper's comparison (Table 1 / Figure 5) on the built-in three styles; per style: mean avg_speed m/s, mean_gap m of the rollouts")
