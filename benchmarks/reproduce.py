@@ -28,8 +28,8 @@ import pandas as pd
 
 from driverstyle.drive import PolicyController, _with_controlled, drive, drive_experts
 from driverstyle.generate import generate
-from driverstyle.learn.gail import ADVERSARIAL_ALGOS, AdversarialConfig, train_adversarial
-from driverstyle.learn.model import ALGOS, TrainConfig
+from driverstyle.learn.gail import AdversarialConfig, train_adversarial
+from driverstyle.learn.model import ADVERSARIAL_ALGOS, ALGOS, TABLE_ALGOS, TrainConfig
 from driverstyle.learn.train import accel_rmse_per_driver, train
 from driverstyle.metrics import STAT_KEYS, episode_stats
 from driverstyle.scenario import load_scenario
@@ -147,7 +147,7 @@ def main() -> None:
     config = TrainConfig(seed=0) if args.epochs is None else TrainConfig(seed=0, epochs=args.epochs)
 
     models, runs, env_steps = {}, {a: [] for a in algos}, dict.fromkeys(algos, 0)
-    table_algos = [a for a in algos if a in ("stylebc", "bc")]
+    table_algos = [a for a in algos if a in TABLE_ALGOS]
     for repeat in range(3 if table_algos else 0):  # alternating, medians: the machine's load moves
         for algo in table_algos:
             t0 = time.perf_counter()

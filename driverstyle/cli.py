@@ -66,7 +66,7 @@ def _cmd_train(args) -> int:
 
     from driverstyle.types import DriverstyleError
 
-    from driverstyle.learn.model import TrainConfig, save
+    from driverstyle.learn.model import ADVERSARIAL_ALGOS, TrainConfig, save
     from driverstyle.learn.train import train
     from driverstyle.table import read_table
 
@@ -80,7 +80,7 @@ def _cmd_train(args) -> int:
     # Eq. 6 warm-up epochs only matter with --styles; keep them below a short --epochs.
     overrides["warmup_epochs"] = max(0, min(TrainConfig().warmup_epochs, args.epochs - 1))
     config = replace(TrainConfig(), **overrides)
-    adversarial_algo = args.algo in ("gail", "infogail")
+    adversarial_algo = args.algo in ADVERSARIAL_ALGOS
     if args.finetune_replay and args.algo != "stylebc":
         raise DriverstyleError(f"--finetune-replay fine-tunes a Style BC policy; it does not go with --algo {args.algo}")
     if not adversarial_algo and (args.env_steps is not None or args.scenario is not None):

@@ -327,7 +327,7 @@ def _write(path, payload) -> None:
 
 
 class _Foreign:
-    pass
+    """A class outside driverstyle: a file pickling it would run code when unpickled."""
 
 
 @pytest.mark.parametrize(

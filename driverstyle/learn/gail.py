@@ -34,13 +34,12 @@ from torch.nn import functional as F
 from tqdm.auto import tqdm
 
 from driverstyle.envs import CarFollowingEnv
-from driverstyle.learn.model import StyleBCModel, StyleBCNet, TrainConfig, mlp
+from driverstyle.learn.model import ADVERSARIAL_ALGOS, StyleBCModel, StyleBCNet, TrainConfig, mlp
 from driverstyle.learn.ppo import PPO, Critic, PPOConfig, Rollout, gaussian_log_prob
 from driverstyle.learn.train import TrainingData, _seeded, _time_step, train
 from driverstyle.scenario import DEFAULT_SCENARIO
 from driverstyle.types import DriverstyleError
 
-ADVERSARIAL_ALGOS: tuple[str, ...] = ("gail", "infogail")
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -26,7 +26,10 @@ from driverstyle.types import DriverstyleError, ModelFileError, UnknownDriverErr
 
 FORMAT_TAG = "driverstyle-model"
 FORMAT_VERSION = 1
-ALGOS: tuple[str, ...] = ("stylebc", "bc", "gail", "infogail")
+#: Algorithms that learn from the table alone, and those that learn in the simulator (GAIL, InfoGAIL).
+TABLE_ALGOS: tuple[str, ...] = ("stylebc", "bc")
+ADVERSARIAL_ALGOS: tuple[str, ...] = ("gail", "infogail")
+ALGOS: tuple[str, ...] = TABLE_ALGOS + ADVERSARIAL_ALGOS
 #: Algorithms whose policy takes a style vector (InfoGAIL's latent codes play the role of styles).
 STYLED_ALGOS: tuple[str, ...] = ("stylebc", "infogail")
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)

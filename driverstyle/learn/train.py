@@ -30,7 +30,7 @@ import torch
 from torch import nn
 from tqdm.auto import tqdm
 
-from driverstyle.learn.model import ALGOS, StyleBCModel, StyleBCNet, TrainConfig, beta_nll, style_errors
+from driverstyle.learn.model import ALGOS, TABLE_ALGOS, StyleBCModel, StyleBCNet, TrainConfig, beta_nll, style_errors
 from driverstyle.learn.observation import episode_codes, features_from_table
 from driverstyle.types import IDM_COLUMNS, DriverstyleError
 
@@ -262,7 +262,7 @@ def train(table: pd.DataFrame, *, algo: str = "stylebc", n_styles: int | None = 
     config = config if config is not None else TrainConfig()
     if algo not in ALGOS:
         raise DriverstyleError(f"unknown algorithm {algo!r}; choose one of: {', '.join(ALGOS)}")
-    if algo not in ("stylebc", "bc"):
+    if algo not in TABLE_ALGOS:
         raise DriverstyleError(f"{algo} learns in the simulator: use driverstyle.learn.gail.train_adversarial(table, algo={algo!r})")
     if n_styles is not None and (algo != "stylebc" or isinstance(n_styles, bool) or not isinstance(n_styles, int) or n_styles < 1):
         raise DriverstyleError(f"n_styles={n_styles!r}: give a positive number of styles, and only with algo 'stylebc'")
