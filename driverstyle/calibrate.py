@@ -26,7 +26,8 @@ from scipy.optimize import differential_evolution
 from tqdm.auto import tqdm
 
 from driverstyle.idm import sumo_idm_next_speed
-from driverstyle.replay import Segment, leader_replay, replay_metrics, replay_segments
+from driverstyle.replay import leader_replay, replay_metrics
+from driverstyle.segments import COLLISION_SPACING_ERROR, Segment, replay_segments
 from driverstyle.table import atomic_write
 from driverstyle.types import DriverstyleError, IDMParams
 
@@ -39,7 +40,6 @@ BOUNDS: dict[str, tuple[float, float]] = {
     "desired_speed": (1.0, 45.0),  # v0, m/s
     "delta": (1.0, 8.0),  # δ, only with fit_delta
 }
-COLLISION_PENALTY = 1e3  # m added to the RMSE of a candidate whose replay collides
 FITTED = ("accel", "decel", "tau", "min_gap", "desired_speed")
 
 
@@ -78,8 +78,8 @@ class _Batch:
         self.speed0 = np.array([s.speed[0] for s in segments])
         for i, s in enumerate(segments):
             m = len(s.gap)
-            # SUMO's replay records the steps before the last leader speed; so does this one.
-            self.valid[i, : m - 1] = True
+            # Rows 1 … m−1 are scored (row 0 is the given initial state), as in SUMO's replay.
+            self.valid[i, 1:m] = True
             self.obs_gap[i, :m] = s.gap
             self.leader_speed[i, :m] = s.leader_speed
             self.leader_speed[i, m:] = s.leader_speed[-1]
@@ -91,17 +91,18 @@ class _Batch:
         n_pop, (n_seg, n_steps) = params.shape[1], self.valid.shape
         speed = np.broadcast_to(self.speed0, (n_pop, n_seg)).copy()
         gap = np.broadcast_to(self.obs_gap[:, 0], (n_pop, n_seg)).copy()
-        sq = ((gap - self.obs_gap[:, 0]) ** 2).sum(axis=1)
-        collided = np.zeros(n_pop, dtype=bool)
+        sq = np.zeros(n_pop)
+        collided = np.zeros((n_pop, n_seg), dtype=bool)
         for k in range(n_steps - 1):
             speed = sumo_idm_next_speed(speed, gap, self.leader_speed[:, k], dt=self.dt, **p)
             # SUMO's Euler update: both vehicles move by their new speeds.
             gap = gap + (self.leader_speed[:, k + 1] - speed) * self.dt
-            valid = self.valid[:, k + 1]
-            collided |= ((gap <= 0) & valid).any(axis=1)
-            gap = np.maximum(gap, 1e-3)
-            sq += (((gap - self.obs_gap[:, k + 1]) ** 2) * valid).sum(axis=1)
-        return np.sqrt(sq / self.n_valid) + COLLISION_PENALTY * collided
+            # The collision rule of driverstyle.segments: from the first overlap on, each row
+            # counts COLLISION_SPACING_ERROR (the follower keeps driving, but is no longer scored).
+            collided |= gap < 0
+            err = np.where(collided, COLLISION_SPACING_ERROR**2, (gap - self.obs_gap[:, k + 1]) ** 2)
+            sq += (err * self.valid[:, k + 1]).sum(axis=1)
+        return np.sqrt(sq / self.n_valid)
 
 
 def _fit(job: tuple) -> tuple[str, np.ndarray, float, int]:

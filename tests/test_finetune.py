@@ -39,10 +39,10 @@ def test_the_torch_rollout_is_sumo_leader_replay(demos, model):
         speed, gap = unroll(model, _own_vectors(model, segments), batch)
     for i, seg in enumerate(segments):
         rows = replayed[replayed["segment"] == seg.key]
-        n = len(rows)
-        assert n == int(batch.mask[i].sum()) or rows["collision"].any()
-        np.testing.assert_allclose(gap[i, :n].numpy(), rows["gap"].to_numpy(), atol=1e-3)
-        np.testing.assert_allclose(speed[i, :n].numpy(), rows["speed"].to_numpy(), atol=1e-3)
+        assert len(rows) == len(seg.speed) - 1 == int(batch.mask[i].sum())  # every row but the given first
+        ok = ~rows["collision"].to_numpy()
+        np.testing.assert_allclose(gap[i, 1 : len(seg.speed)].numpy()[ok], rows["gap"].to_numpy()[ok], atol=1e-3)
+        np.testing.assert_allclose(speed[i, 1 : len(seg.speed)].numpy()[ok], rows["speed"].to_numpy()[ok], atol=1e-3)
 
 
 def test_fine_tuning_reduces_the_replay_spacing_error_and_keeps_the_original(demos, model):

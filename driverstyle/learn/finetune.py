@@ -3,7 +3,7 @@
 Style BC learns from one-step accelerations, so a small bias of the mean action compounds when
 the policy drives: under leader replay its gap drifts from the record. Here the style policy is
 unrolled in torch over stretches of the training table behind one leader, with the kinematics
-SUMO applies to a speed-controlled follower in :func:`driverstyle.replay.leader_replay`
+SUMO applies to a speed-controlled follower in ``driverstyle.replay.leader_replay``
 (speed mode 0, ``setSpeed`` each step, SUMO's default Euler update):
 
     v[k+1] = max(0, v[k] + a[k]·dt),   x[k+1] = x[k] + v[k+1]·dt,
@@ -38,10 +38,10 @@ import torch
 
 from driverstyle.learn.model import StyleBCModel, beta_nll
 from driverstyle.learn.observation import features_from_table
-from driverstyle.replay import Segment, replay_segments
+from driverstyle.segments import COLLISION_SPACING_ERROR, Segment, replay_segments
 from driverstyle.types import GAP_RANGE, DriverstyleError, UnknownDriverError
 
-__all__ = ["FinetuneConfig", "ReplayBatch", "finetune_replay", "replay_errors", "unroll"]
+__all__ = ["FinetuneConfig", "ReplayBatch", "finetune_replay", "replay_errors", "replay_row_errors", "unroll"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -88,7 +88,7 @@ class ReplayBatch:
     speed: torch.Tensor  # (B, T) m/s, recorded follower speed
     gap: torch.Tensor  # (B, T) m, recorded gap
     leader_speed: torch.Tensor  # (B, T) m/s, recorded leader speed
-    mask: torch.Tensor  # (B, T) bool: the rows leader replay compares (all but a stretch's last)
+    mask: torch.Tensor  # (B, T) bool: the rows a replay scores (all of a stretch's but its first, the given state)
     item: np.ndarray  # (B,) int, which input (segment) each row comes from
 
     @classmethod
@@ -100,7 +100,7 @@ class ReplayBatch:
         pad = lambda x: np.pad(np.asarray(x, dtype=np.float64), (0, length - len(x)), mode="edge")  # noqa: E731
         mask = np.zeros((len(arrays), length), dtype=bool)
         for i, (s, _, _) in enumerate(arrays):
-            mask[i, : len(s) - 1] = True
+            mask[i, 1 : len(s)] = True
         as_t = lambda k: torch.as_tensor(np.stack([pad(a[k]) for a in arrays]), dtype=torch.float32)  # noqa: E731
         return cls(as_t(0), as_t(1), as_t(2), torch.as_tensor(mask), np.arange(len(arrays)) if item is None else np.asarray(item))
 
@@ -118,6 +118,17 @@ def _features(speed: torch.Tensor, gap: torch.Tensor, leader_speed: torch.Tensor
         torch.where(has_leader, leader_speed - speed, torch.zeros_like(gap)),
         has_leader.to(speed.dtype),
     ], dim=-1)
+
+
+def replay_row_errors(speed: torch.Tensor, gap: torch.Tensor, batch: "ReplayBatch") -> tuple[torch.Tensor, torch.Tensor]:
+    """Squared spacing (m²) and speed ((m/s)²) errors of every row of an unrolled ``batch``, by
+    the rule of :mod:`driverstyle.segments`: from the first negative gap on, a row counts
+    COLLISION_SPACING_ERROR and the recorded speed (no gradient flows through those rows).
+    Rows outside ``batch.mask`` are zero."""
+    collided = torch.cummax((gap < 0).to(torch.int8), dim=1).values.bool()
+    spacing = torch.where(collided, torch.full_like(gap, COLLISION_SPACING_ERROR**2), (gap - batch.gap) ** 2)
+    speed_sq = torch.where(collided, batch.speed**2, (speed - batch.speed) ** 2)
+    return spacing * batch.mask, speed_sq * batch.mask
 
 
 def unroll(model: StyleBCModel, vectors: torch.Tensor, batch: ReplayBatch, *, dt: float | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -216,7 +227,8 @@ def finetune_replay(model: StyleBCModel, table: pd.DataFrame, *, config: Finetun
                 opt.param_groups[0]["lr"], opt.param_groups[1]["lr"] = config.lr * lr_scale, config.style_lr * lr_scale
                 vectors = net.style_table(window_rows)
                 speed, gap = unroll(tuned, vectors, batch)
-                err = ((gap - batch.gap) ** 2 + config.speed_weight * (speed - batch.speed) ** 2) * batch.mask
+                spacing_sq, speed_sq = replay_row_errors(speed, gap, batch)
+                err = spacing_sq + config.speed_weight * speed_sq
                 if config.window_rmse:
                     loss = torch.sqrt(err.sum(dim=1) / batch.mask.sum(dim=1) + 1e-6).mean()
                 else:
@@ -250,7 +262,7 @@ def replay_errors(model: StyleBCModel, table: pd.DataFrame, *, chunk: int = 8192
     known driver's style vector. Returns the spacing RMSE (m) and the speed RMSE (m/s) over all
     replayed rows of each episode, indexed by (driver_id, episode_id), one column per driver of
     ``model.driver_ids``; NaN for an episode without a stretch behind one leader of 5 s or more.
-    Unlike SUMO, a rollout that collides goes on (the gap turns negative) and keeps counting."""
+    A rollout that collides is scored by the rule of :mod:`driverstyle.segments`, as in SUMO."""
     if not model.uses_styles:
         raise DriverstyleError(f"replay scoring needs a model with style vectors (this one is {model.algo})")
     keys = table[["driver_id", "episode_id"]].astype(str).drop_duplicates()
@@ -277,8 +289,9 @@ def replay_errors(model: StyleBCModel, table: pd.DataFrame, *, chunk: int = 8192
                 part = pairs[lo : lo + chunk]
                 sub = batch.take(torch.as_tensor(part[:, 0]))
                 v, g = unroll(model, vectors[torch.as_tensor(part[:, 1])], sub)
-                sums[0, part[:, 0], part[:, 1]] = (((g - sub.gap) ** 2) * sub.mask).sum(dim=1).numpy()
-                sums[1, part[:, 0], part[:, 1]] = (((v - sub.speed) ** 2) * sub.mask).sum(dim=1).numpy()
+                spacing_sq, speed_sq = replay_row_errors(v, g, sub)
+                sums[0, part[:, 0], part[:, 1]] = spacing_sq.sum(dim=1).numpy()
+                sums[1, part[:, 0], part[:, 1]] = speed_sq.sum(dim=1).numpy()
     finally:
         torch.set_num_threads(threads)
     total = np.zeros((2, len(index), n_drivers))
