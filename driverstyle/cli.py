@@ -74,15 +74,15 @@ def _cmd_train(args) -> int:
     if not out.parent.is_dir():
         raise _bad_path(out)
     table = read_table(args.table)
-    overrides = {k: getattr(args, k) for k in ("style_dim", "k", "lr", "style_lr", "epochs", "batch_size", "history", "seed")}
+    overrides = {k: getattr(args, k) for k in ("style_dim", "k", "lr", "style_lr", "epochs", "batch_size", "seed")}
     overrides["shared_sizes"] = tuple(args.shared_sizes)
     overrides["policy_sizes"] = tuple(args.policy_sizes)
     # Eq. 6 warm-up epochs only matter with --styles; keep them below a short --epochs.
     overrides["warmup_epochs"] = max(0, min(TrainConfig().warmup_epochs, args.epochs - 1))
     config = replace(TrainConfig(), **overrides)
     adversarial_algo = args.algo in ADVERSARIAL_ALGOS
-    if args.finetune_replay and args.algo != "stylebc":
-        raise DriverstyleError(f"--finetune-replay fine-tunes a Style BC policy; it does not go with --algo {args.algo}")
+    if args.finetune_replay and adversarial_algo:
+        raise DriverstyleError(f"--finetune-replay fine-tunes a Style BC or BC policy; it does not go with --algo {args.algo}")
     if not adversarial_algo and (args.env_steps is not None or args.scenario is not None):
         raise DriverstyleError(f"--env-steps and --scenario set the simulator that gail and infogail learn in; {args.algo} learns from the table alone")
     if adversarial_algo:
@@ -95,20 +95,40 @@ def _cmd_train(args) -> int:
             adversarial["n_codes"] = args.styles if args.styles is not None else _n_labelled_styles(table)
         elif args.styles is not None:
             raise DriverstyleError("--styles N goes with --algo stylebc (N style vectors) or infogail (N latent codes), not gail")
+        if args.history is not None:
+            config = replace(config, history=args.history)
         result = train_adversarial(table, algo=args.algo, config=config, adversarial=AdversarialConfig(**adversarial), progress=not args.quiet)
         model = result.model
         save(model, out)
         codes = f"{model.n_styles} latent codes, " if model.uses_styles else ""
         print(f"wrote {out}: {model.algo}, {len(model.driver_ids)} drivers, {codes}{result.env_steps} environment steps in {result.seconds:.0f} s")
         return 0
-    model = train(table, algo=args.algo, n_styles=args.styles, config=config, progress=not args.quiet)
-    if args.finetune_replay:
-        from driverstyle.learn.finetune import FinetuneConfig, finetune_replay
+    from driverstyle.learn.finetune import FinetuneConfig
+    from driverstyle.learn.recipe import is_real, learn
 
-        model = finetune_replay(model, table, config=FinetuneConfig(steps=args.finetune_steps, seed=args.seed))
+    model = learn(table, algo=args.algo, n_styles=args.styles, config=config, history=args.history, finetune=args.finetune_replay,
+                  finetune_config=FinetuneConfig(steps=args.finetune_steps, seed=args.seed), progress=not args.quiet)
     save(model, out)
-    print(f"wrote {out}: {model.algo}, {len(model.driver_ids)} drivers, {model.n_styles} style vectors"
-          + (f", fine-tuned by leader replay ({args.finetune_steps} steps)" if args.finetune_replay else ""))
+    kind = "real drivers" if is_real(table) else "simulated drivers"
+    tuned = f", fine-tuned by leader replay ({model.finetune_config['steps']} steps)" if model.finetune_config else ""
+    print(f"wrote {out}: {model.algo} for {kind}, {len(model.driver_ids)} drivers, {model.n_styles} style vectors, "
+          f"history {model.config.history}{tuned}")
+    return 0
+
+
+def _cmd_profile(args) -> int:
+    from driverstyle.learn.model import load, save
+    from driverstyle.learn.profile import ProfileConfig, profile
+    from driverstyle.table import check_output_path, read_table
+
+    check_output_path(args.out, (".pt",))
+    model = load(args.model)
+    table = read_table(args.table)
+    result = profile(model, table, config=ProfileConfig(steps=args.steps, seed=args.seed), progress=not args.quiet)
+    if result.skipped:
+        print(f"kept the vectors of {len(result.skipped)} driver(s) the model already knew: {', '.join(result.skipped[:5])}", file=sys.stderr)
+    save(result.model, args.out)
+    print(f"wrote {args.out}: {len(result.profiled)} new driver(s) profiled, {len(result.model.driver_ids)} known in all")
     return 0
 
 
@@ -130,12 +150,14 @@ def _bad_path(path: Path):
 
 
 def _cmd_drive(args) -> int:
-    from driverstyle.drive import drive
+    from driverstyle.drive import drive, population_drivers
     from driverstyle.learn.model import load
     from driverstyle.table import check_output_path, write_table
 
     out = check_output_path(args.out)
     model = load(args.model)
+    if args.driver is not None and population_drivers(model, [args.driver]):
+        print(f"the model does not know driver {args.driver!r}: it drives by its population policy", file=sys.stderr)
     result = drive(
         model, driver=args.driver, style=args.style, all_drivers=args.all, scenario=args.scenario,
         episodes=args.episodes, duration=args.duration, seed=args.seed, controlled=args.controlled,
@@ -151,6 +173,10 @@ def _cmd_evaluate(args) -> int:
     from driverstyle.table import read_table
 
     rows = evaluate(args.model, read_table(args.table), progress=not args.json)
+    strangers = [r["driver_id"] for r in rows if r["population"]]
+    if strangers:
+        print(f"{len(strangers)} driver(s) the model does not know were driven by its population policy "
+              f"(fit them vectors with `driverstyle profile`): {', '.join(strangers[:5])}{', …' if len(strangers) > 5 else ''}", file=sys.stderr)
     if args.json:
         print(json.dumps(rows, indent=2))
     else:
@@ -299,9 +325,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--env-steps", type=int, default=None,
                    help="gail, infogail: simulator steps of rollouts, 0.1 s each, more than 2000 (default: 100000)")
     p.add_argument("--scenario", default=None, help="gail, infogail: the scenario they learn in (default: car_following)")
-    p.add_argument("--finetune-replay", action="store_true",
-                   help="stylebc: then fine-tune the style policy in closed loop by a differentiable leader replay "
-                        "of the table (for real drivers; benchmarked with --history 10)")
+    p.add_argument("--finetune-replay", action=argparse.BooleanOptionalAction, default=None,
+                   help="stylebc, bc: then fine-tune the policy in closed loop by a differentiable leader replay of the "
+                        "table (default: on for real drivers, i.e. a source other than sumo or highway-env)")
     p.add_argument("--finetune-steps", type=int, default=40, help="optimiser steps of --finetune-replay")
     p.add_argument("--style-dim", type=int, default=defaults.style_dim, help="d, length of a style vector")
     p.add_argument("--shared-sizes", type=int, nargs="+", default=list(defaults.shared_sizes), metavar="W",
@@ -313,16 +339,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--style-lr", type=float, default=defaults.style_lr, help="learning rate of the style vectors")
     p.add_argument("--epochs", type=int, default=defaults.epochs, help="passes over the table")
     p.add_argument("--batch-size", type=int, default=defaults.batch_size, help="rows per minibatch")
-    p.add_argument("--history", type=int, default=defaults.history, help="previous rows in the observation")
+    p.add_argument("--history", type=int, default=None,
+                   help="previous rows in the observation (default: 10 for real drivers, 0 for simulated ones)")
     p.add_argument("--seed", type=int, default=defaults.seed, help="seed of initialisation and shuffling")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_train)
+
+    p = sub.add_parser("profile", help="fit a style vector per new driver of a table, every network weight frozen",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("model", help="Style BC model file from train")
+    p.add_argument("table", help="trajectory table of the new drivers (with leaders)")
+    p.add_argument("--out", required=True, help="model file to write: the old drivers and the new ones")
+    p.add_argument("--steps", type=int, default=60, help="optimiser steps")
+    p.add_argument("--seed", type=int, default=0, help="seed")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.set_defaults(func=_cmd_profile)
 
     p = sub.add_parser("drive", help="drive SUMO vehicles with a learned driver's style (libsumo)",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("model", help="model file from train")
     who = p.add_mutually_exclusive_group(required=True)
-    who.add_argument("--driver", help="one driver id the model knows")
+    who.add_argument("--driver", help="one driver id (one the model does not know drives by its population policy)")
     who.add_argument("--style", help="every driver of this style")
     who.add_argument("--all", action="store_true", help="every driver the model knows")
     p.add_argument("--scenario", default="car_following", help="built-in scenario name or folder")

@@ -81,7 +81,7 @@ def crosscheck(
     results = []
     bar = tqdm(total=len(drivers), desc="crosscheck", unit="driver", disable=None if progress else True)
     for driver_id in drivers:
-        index = np.array([model.driver_index(driver_id)])
+        index = model.lookup([driver_id])
         rows_by_sim = {}
         for sim_class in (SumoSim, HighwaySim):
             with sim_class(sc) as sim:

@@ -8,6 +8,7 @@ vehicle that collides is recorded up to that row (``collision`` True) and counte
 
 from __future__ import annotations
 
+import hashlib
 from collections import deque
 from dataclasses import dataclass, replace
 
@@ -33,6 +34,7 @@ class PolicyController:
     """
 
     def __init__(self, model, driver_index: np.ndarray, *, sample: bool = False, rng: np.random.Generator | None = None) -> None:
+        """``driver_index``: each vehicle's driver (:meth:`StyleBCModel.lookup`; −1 the population policy)."""
         self.model = model
         self.driver_index = np.asarray(driver_index, dtype=np.int64)
         self.sample = sample
@@ -74,7 +76,7 @@ def choose_drivers(model, *, driver: str | None = None, style: str | None = None
     if sum(x is not None and x is not False for x in (driver, style, all_drivers or None)) != 1:
         raise DriverstyleError("choose exactly one of --driver ID, --style NAME or --all")
     if driver is not None:
-        model.driver_index(driver)  # raises with the known ids
+        # A driver the model does not know drives by the population policy (see StyleBCModel.lookup).
         return [str(driver)]
     if style is not None:
         chosen = [d for d in model.driver_ids if model.driver_styles.get(d) == style]
@@ -112,11 +114,28 @@ def _label(rows: pd.DataFrame, who: dict[str, str], model, k: int, scenario: str
     return rows
 
 
+def _seed_index(model, driver_id: str) -> int:
+    """The driver's place in the model, or for a driver it does not know a number drawn from its
+    id (stable across runs and models), to derive its episodes' seeds from."""
+    index = int(model.lookup([driver_id])[0])
+    if index >= 0:
+        return index
+    return int.from_bytes(hashlib.sha256(str(driver_id).encode()).digest()[:4], "little") % 2**31
+
+
+def population_drivers(model, drivers) -> list[str]:
+    """Those of ``drivers`` that a style model does not know: it drives them by its population
+    (target) policy. Empty for a model without per-driver input."""
+    if not model.uses_styles:
+        return []
+    return [str(d) for d, i in zip(drivers, model.lookup(drivers)) if i < 0]
+
+
 def rollout_episodes(model, drivers: list[str], sc, *, episodes: int, duration: float, seed: int):
     """(driver id, episode number, seed, ego IDM, spec) of every rollout; the seeds depend on the
     driver's place in the model, so a driver meets the same traffic whoever else is driven."""
     for driver_id in drivers:
-        d_index = model.driver_index(driver_id)
+        d_index = _seed_index(model, driver_id)
         truth = model.idm_params.get(driver_id)
         idm = IDMParams.from_columns(truth) if truth else POLICY_VTYPE_IDM
         for k in range(episodes):
@@ -163,7 +182,7 @@ def drive(
             # The ego is the chosen driver; further controlled vehicles cycle through the others.
             d_pos = drivers.index(driver_id)
             ids = [drivers[(d_pos + j) % len(drivers)] for j in range(len(tracked))]
-            index = np.array([model.driver_index(d) for d in ids])
+            index = model.lookup(ids)
             controller = PolicyController(model, index, sample=sample, rng=np.random.default_rng([ep_seed, 1]))
             rows = run_episode(sim, spec, tracked=tracked, controller=controller)
             collisions += int(rows.groupby("vehicle")["collision"].any().sum())

@@ -14,6 +14,7 @@ import numpy as np
 import pandas as pd
 
 from driverstyle.calibrate import load_profiles
+from driverstyle.drive import population_drivers
 from driverstyle.idm import sumo_idm_next_speed
 from driverstyle.metrics import episode_stats
 from driverstyle.replay import leader_replay, replay_metrics, replay_segments
@@ -35,12 +36,15 @@ def idm_accel_rmse(profiles: dict[str, IDMParams], table: pd.DataFrame) -> dict[
 
 
 def evaluate(model_path: str | Path, table: pd.DataFrame, *, progress: bool = True) -> list[dict]:
-    """One object per driver, as ``evaluate --json`` prints them (DESIGN.md)."""
+    """One object per driver, as ``evaluate --json`` prints them (docs/ARCHITECTURE.md), plus
+    ``population``: whether a style model drove the driver by its population policy (it does
+    not know the driver; ``driverstyle profile`` fits it a vector)."""
     model_path = Path(model_path)
     if model_path.suffix.lower() == ".json":
         profiles = load_profiles(model_path)
         rmse = idm_accel_rmse(profiles, table)
         replayer = {"idm": profiles}
+        population = set()
     else:
         from driverstyle.learn.model import load
         from driverstyle.learn.train import accel_rmse_per_driver
@@ -48,6 +52,7 @@ def evaluate(model_path: str | Path, table: pd.DataFrame, *, progress: bool = Tr
         model = load(model_path)
         rmse = accel_rmse_per_driver(model, table)
         replayer = {"model": model}
+        population = set(population_drivers(model, list(rmse)))
     eps = episode_stats(table)
     replay = replay_metrics(leader_replay(table, progress=progress, **replayer)) if replay_segments(table) else None
     rows = []
@@ -61,5 +66,6 @@ def evaluate(model_path: str | Path, table: pd.DataFrame, *, progress: bool = Tr
             "spacing_nrmse": None if closed is None else float(closed["spacing_nrmse"]),
             "speed_rmse": None if closed is None else float(closed["speed_rmse"]),
             "collisions": None if closed is None else int(closed["collisions"]),
+            "population": d in population,  # a driver the style model does not know: its population policy drove
         })
     return rows

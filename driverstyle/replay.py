@@ -52,7 +52,7 @@ def leader_replay(
             if abs(seg.dt - scenario.step_length) > 1e-9:
                 raise DriverstyleError(f"episode {seg.episode_id}: step {seg.dt} s; leader replay runs at {scenario.step_length} s")
             if model is not None:
-                index = np.array([model.driver_index(seg.driver_id)])
+                index = model.lookup([seg.driver_id])  # a driver the model does not know: its population policy
                 follower = IDMParams.from_columns(model.idm_params[seg.driver_id]) if seg.driver_id in model.idm_params else POLICY_VTYPE_IDM
                 controller = PolicyController(model, index)
             else:

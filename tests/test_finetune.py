@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from driverstyle.learn.finetune import FinetuneConfig, ReplayBatch, finetune_replay, replay_errors, unroll
+from driverstyle.learn.finetune import FinetuneConfig, ReplayBatch, finetune_replay, replay_errors, replay_row_errors, unroll
 from driverstyle.generate import generate
 from driverstyle.identify import identify
 from driverstyle.learn.model import TrainConfig
@@ -53,10 +53,18 @@ def test_fine_tuning_reduces_the_replay_spacing_error_and_keeps_the_original(dem
     after = replay_errors(tuned, demos)[0]
     own = lambda errors: np.nanmean([errors.loc[k, k[0]] for k in errors.index])  # noqa: E731
     assert own(after) < 0.8 * own(before), (own(before), own(after))
-    # The input model is untouched; the tuned one keeps the target policy (the BC baseline).
+    # The input model is untouched; the tuned one keeps θ_target, its population policy's layers
+    # ω_target learn in closed loop too (and drive the table better than before).
     assert torch.equal(model.net.style_table.weight, table_before)
-    for p, q, r in zip(model.net.target.parameters(), tuned.net.target.parameters(), target_before):
-        assert torch.equal(p, r) and torch.equal(q, r)
+    for p, r in zip(model.net.target.parameters(), target_before):
+        assert torch.equal(p, r)
+    for p, q in zip(model.net.target.shared.parameters(), tuned.net.target.shared.parameters()):
+        assert torch.equal(p, q)
+    population = lambda m: float(np.nanmean([ev for ev in _population_errors(m, demos)]))  # noqa: E731
+    assert population(tuned) < population(model)
+    frozen = finetune_replay(model, demos, config=FinetuneConfig(steps=3, tune_target=False, seed=0))
+    for p, q in zip(model.net.target.parameters(), frozen.net.target.parameters()):
+        assert torch.equal(p, q)
     # By default only the policy layers move; the style vectors stay as Style BC learned them.
     assert torch.equal(tuned.net.style_table.weight, table_before)
     assert not all(torch.equal(p, q) for p, q in zip(model.net.style.policy.parameters(), tuned.net.style.policy.parameters()))
@@ -66,6 +74,16 @@ def test_fine_tuning_reduces_the_replay_spacing_error_and_keeps_the_original(dem
         assert torch.equal(p, q)
     styled = finetune_replay(model, demos, config=FinetuneConfig(steps=5, tune_styles=True, seed=0))
     assert not torch.equal(styled.net.style_table.weight, table_before)
+
+
+def _population_errors(model, demos):
+    """Spacing RMSE (m) of every stretch of ``demos`` under the population (target) policy."""
+    segments = replay_segments(demos)
+    batch = ReplayBatch.from_arrays([(s.speed, s.gap, s.leader_speed) for s in segments])
+    with torch.no_grad():
+        speed, gap = unroll(model, None, batch)
+    spacing, _ = replay_row_errors(speed, gap, batch)
+    return torch.sqrt(spacing.sum(dim=1) / batch.mask.sum(dim=1)).numpy()
 
 
 def test_replay_errors_cover_every_episode_and_driver(demos, model):
@@ -91,8 +109,6 @@ def test_bad_input_is_refused(demos, model):
     with pytest.raises(DriverstyleError, match="fine-tuning configuration"):
         FinetuneConfig(window=-1.0)
     bc = train(demos, algo="bc", config=TrainConfig(**SMALL), progress=False)
-    with pytest.raises(DriverstyleError, match="Style BC"):
-        finetune_replay(bc, demos)
     with pytest.raises(DriverstyleError, match="needs a model with style vectors"):
         identify(bc, demos)
     with pytest.raises(DriverstyleError, match="does not know"):
@@ -109,8 +125,8 @@ def test_cli_fine_tunes_and_identifies_by_replay(demos, tmp_path, capsys):
     table, out = tmp_path / "demos.parquet", tmp_path / "m.pt"
     write_table(demos, table)
     small = ["--epochs", "3", "--shared-sizes", "32", "32", "--policy-sizes", "16", "--style-dim", "4", "--history", "3", "--quiet"]
-    assert main(["train", str(table), "--algo", "bc", "--finetune-replay", "--out", str(out), *small]) == 2
-    assert "does not go with --algo bc" in capsys.readouterr().err and not out.exists()
+    assert main(["train", str(table), "--algo", "gail", "--finetune-replay", "--out", str(out), *small]) == 2
+    assert "does not go with --algo gail" in capsys.readouterr().err and not out.exists()
     assert main(["train", str(table), "--finetune-replay", "--finetune-steps", "5", "--out", str(out), *small]) == 0
     assert "fine-tuned by leader replay (5 steps)" in capsys.readouterr().out
     plain = train(demos, config=TrainConfig(**SMALL, history=3), progress=False)

@@ -291,8 +291,11 @@ def test_unknown_driver_and_unknown_algorithm_are_named(split, stylebc):
         stylebc.driver_index("nobody")
     with pytest.raises(UnknownDriverError):
         stylebc.act(np.zeros((2, 4)), np.array([0, 99]))
-    with pytest.raises(UnknownDriverError, match="'stranger'"):
-        accel_rmse_per_driver(stylebc, split[1].assign(driver_id="stranger"))
+    # A driver the model does not know is acted on by the population (target) policy.
+    stranger = split[1].assign(driver_id="stranger")
+    expected = stylebc.act(features_from_table(stranger, history=stylebc.config.history), None)
+    rmse = np.sqrt(np.mean((expected - stranger["accel"].to_numpy()) ** 2))
+    assert accel_rmse_per_driver(stylebc, stranger) == {"stranger": pytest.approx(rmse)}
     with pytest.raises(DriverstyleError, match="stylebc, bc, gail, infogail"):
         train(split[0], algo="ppo", progress=False)
 

@@ -53,9 +53,9 @@ def test_evaluate_json(trained, capsys):
 def test_bad_inputs_exit_2_with_one_line(trained, capsys, tmp_path):
     folder, demos, model = trained
     capsys.readouterr()
-    assert main(["drive", str(model), "--driver", "nobody", "--out", str(tmp_path / "r.parquet")]) == 2
+    assert main(["drive", str(model), "--style", "nobody", "--out", str(tmp_path / "r.parquet")]) == 2
     err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and "'nobody'" in err and "aggressive_00" in err
+    assert len(err.splitlines()) == 1 and "'nobody'" in err and "aggressive" in err
     foreign = tmp_path / "foreign.pt"
     foreign.write_bytes(b"\x80\x04 not a model")
     assert main(["evaluate", str(foreign), str(demos)]) == 2

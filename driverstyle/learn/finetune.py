@@ -29,14 +29,14 @@ from __future__ import annotations
 
 import copy
 import math
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, replace
 from typing import Callable
 
 import numpy as np
 import pandas as pd
 import torch
 
-from driverstyle.learn.model import StyleBCModel, beta_nll
+from driverstyle.learn.model import StyleBCModel, beta_nll, safe_accel
 from driverstyle.learn.observation import features_from_table
 from driverstyle.segments import COLLISION_SPACING_ERROR, Segment, replay_segments
 from driverstyle.types import GAP_RANGE, DriverstyleError, UnknownDriverError
@@ -59,6 +59,9 @@ class FinetuneConfig:
     # policy layers shared by all drivers and C stays as Style BC learned it (Eq. 6, identify),
     # and on a held-out time split of NGSIM I-80 (3 seeds) freezing C generalised as well or better.
     tune_styles: bool = False
+    # Also fine-tune ω_target, the population policy that drives drivers the model does not know,
+    # by the same closed-loop objective on every stretch (BC models always are).
+    tune_target: bool = True
     window_rmse: bool = True  # mean of the windows' RMSE (each window counts alike; better on a held-out split than pooled squared errors)
     speed_weight: float = 0.0  # weight of the speed error, m²/(m/s)², next to the spacing error
     nll_weight: float = 0.1  # weight of the one-step β-NLL on the recorded accel (normalised units)
@@ -131,30 +134,40 @@ def replay_row_errors(speed: torch.Tensor, gap: torch.Tensor, batch: "ReplayBatc
     return spacing * batch.mask, speed_sq * batch.mask
 
 
-def unroll(model: StyleBCModel, vectors: torch.Tensor, batch: ReplayBatch, *, dt: float | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+def unroll(model: StyleBCModel, vectors: torch.Tensor | None, batch: ReplayBatch, *, weights: torch.Tensor | None = None, dt: float | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Leader replay of ``batch`` in torch, each row driven by the style policy with its row of
-    ``vectors`` (B×d style vectors). Returns the simulated (speed m/s, gap m), both (B, T), the
-    first column the recorded initial state. Differentiable in the policy and the vectors."""
-    net = model.net
-    if net.style is None:
-        raise DriverstyleError("closed-loop replay needs a Style BC model (this one is bc)")
+    ``vectors`` (B×d style vectors) moved towards the target policy by ``weights`` (B,; None: all
+    1, see :attr:`StyleBCModel.driver_weights`), or with ``vectors`` None by the target
+    (population) policy alone; the action capped as :meth:`StyleBCModel.cap` caps it. Returns
+    the simulated (speed m/s, gap m), both (B, T), the first column the recorded initial state.
+    Differentiable in the policies and the vectors."""
+    net, config = model.net, model.config
+    if vectors is not None and net.style is None:
+        raise DriverstyleError(f"a replay with style vectors needs a Style BC model (this one is {model.algo})")
     dt = model.dt if dt is None else dt
-    history = int(model.config.history)
+    history = int(config.history)
+    ones = torch.ones(batch.speed.shape[0])
+    weights = ones if weights is None else weights
     speed, gap = batch.speed[:, 0], batch.gap[:, 0]
     past = [_features(speed, gap, batch.leader_speed[:, 0])] * (history + 1)
     speeds, gaps = [speed], [gap]
     for k in range(batch.speed.shape[1] - 1):
-        obs = torch.cat(past, dim=-1)
-        mean, _ = net.style(net.normalise_obs(obs), vectors)
+        x = net.normalise_obs(torch.cat(past, dim=-1))
+        if vectors is None:
+            mean, _ = net.target(x)
+        else:
+            mean, _ = net.style(x, vectors)
+            if not bool((weights == 1).all()):
+                mean = net.target(x)[0] + weights * (mean - net.target(x)[0])
         accel = mean * net.act_std + net.act_mean
+        if config.safety:
+            bound = safe_accel(speed, gap, batch.leader_speed[:, k], dt=dt, decel=config.safe_decel, reaction=config.safe_reaction)
+            accel = torch.clamp(torch.minimum(accel, bound), min=-config.max_decel)
         speed = torch.relu(speed + accel * dt)
         gap = gap + (batch.leader_speed[:, k + 1] - speed) * dt
         speeds.append(speed)
         gaps.append(gap)
-        if history:
-            past = [_features(speed, gap, batch.leader_speed[:, k + 1]), *past[:-1]]
-        else:
-            past = [_features(speed, gap, batch.leader_speed[:, k + 1])]
+        past = [_features(speed, gap, batch.leader_speed[:, k + 1]), *past[:history]]
     return torch.stack(speeds, dim=1), torch.stack(gaps, dim=1)
 
 
@@ -179,80 +192,138 @@ def _driver_rows(model: StyleBCModel, driver_ids) -> torch.Tensor:
     return torch.as_tensor(model.driver_rows[[model.driver_index(d) for d in driver_ids]], dtype=torch.int64)
 
 
+def replay_loss(spacing_sq: torch.Tensor, speed_sq: torch.Tensor, batch: ReplayBatch, config: FinetuneConfig) -> torch.Tensor:
+    """The closed-loop objective: each window's spacing RMSE (m), averaged (or the pooled RMSE)."""
+    err = spacing_sq + config.speed_weight * speed_sq
+    if config.window_rmse:
+        return torch.sqrt(err.sum(dim=1) / batch.mask.sum(dim=1) + 1e-6).mean()
+    return torch.sqrt(err.sum() / batch.mask.sum() + 1e-6)
+
+
+@dataclass(frozen=True, eq=False)
+class _Anchor:
+    """Recorded rows (normalised) for the one-step β-NLL term, with each row's row of C."""
+
+    obs: torch.Tensor
+    act: torch.Tensor
+    rows: torch.Tensor | None
+
+    @classmethod
+    def from_table(cls, model: StyleBCModel, table: pd.DataFrame, rows_of) -> "_Anchor":
+        accel = table["accel"].to_numpy(dtype=np.float64)
+        keep = np.isfinite(accel)
+        net = model.net
+        obs = net.normalise_obs(torch.as_tensor(features_from_table(table, history=model.config.history)[keep]))
+        act = (torch.as_tensor(accel[keep], dtype=torch.float32) - net.act_mean) / net.act_std
+        return cls(obs, act, None if rows_of is None else rows_of(table["driver_id"].astype(str).to_numpy()[keep]))
+
+
+def optimise(groups: list[dict], loss_fn: Callable[[], torch.Tensor], *, steps: int, clip: float, seed: int, progress: str | None = None, on_step: Callable[[int], None] | None = None) -> None:
+    """Adam over parameter ``groups`` (each with its base ``lr``, cosine-decayed over ``steps``) on
+    ``loss_fn()``, on one thread, seeded; the gradient norm clipped to ``clip``."""
+    params = [p for g in groups for p in g["params"]]
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            opt = torch.optim.Adam([dict(g) for g in groups])
+            for step in range(steps):
+                scale = 0.5 * (1.0 + math.cos(math.pi * step / max(1, steps)))
+                for group, base in zip(opt.param_groups, groups):
+                    group["lr"] = base["lr"] * scale
+                loss = loss_fn()
+                opt.zero_grad()
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(params, clip)
+                opt.step()
+                if on_step is not None:
+                    on_step(step)
+                if progress and (step % 10 == 0 or step == steps - 1):
+                    print(f"{progress} step {step}: loss {loss.item():.4f}", flush=True)
+    finally:
+        torch.set_num_threads(threads)
+
+
 def finetune_replay(model: StyleBCModel, table: pd.DataFrame, *, config: FinetuneConfig | None = None, progress: bool = False, on_step: Callable[[int, StyleBCModel], None] | None = None) -> StyleBCModel:
-    """A copy of the Style BC ``model`` whose style policy and style vectors are fine-tuned so that
-    leader replay of ``table`` (validated; the drivers must be known to the model) follows the
-    recorded gaps. The target policy (the BC baseline) is left as it was. Seeded by ``config.seed``.
+    """A copy of ``model`` whose policy layers are fine-tuned so that leader replay of ``table``
+    (validated; the drivers must be known to the model) follows the recorded gaps: ω_style with
+    every driver's own vector (Style BC), and ω_target, the population policy, alone
+    (``config.tune_target``, and always for BC). θ, and C unless ``config.tune_styles``, stay as
+    trained. Seeded by ``config.seed``.
 
     ``on_step(step, model)``, when given, is called after every optimiser step with the model
     being tuned (e.g. to follow a validation error); it must not change the model."""
     config = config if config is not None else FinetuneConfig()
-    if model.algo != "stylebc":
-        raise DriverstyleError(f"replay fine-tuning needs a Style BC model (this one is {model.algo})")
+    if model.algo not in ("stylebc", "bc"):
+        raise DriverstyleError(f"replay fine-tuning needs a Style BC or BC model (this one is {model.algo})")
     unknown = sorted(set(table["driver_id"].astype(str)) - set(model.driver_ids))
-    if unknown:
+    if unknown and model.algo == "stylebc":
         raise UnknownDriverError(f"the model does not know driver(s) {', '.join(unknown[:5])}: fine-tune on the drivers it was trained on")
     segments = [s for s in replay_segments(table) if abs(s.dt - model.dt) < 1e-9]
     if not segments:
         raise DriverstyleError(f"no stretch of the table follows one leader for 5 s or more at dt = {model.dt} s: nothing to fine-tune on")
     arrays, which = _windows(segments, window=config.window, stride=config.stride, min_window=config.min_window)
     batch = ReplayBatch.from_arrays(arrays)
-    window_rows = _driver_rows(model, [segments[i].driver_id for i in which])
-
-    # The recorded rows for the likelihood anchor, with each row's driver.
-    accel = table["accel"].to_numpy(dtype=np.float64)
-    keep = np.isfinite(accel)
-    obs_all = torch.as_tensor(features_from_table(table, history=model.config.history)[keep])
-    rows_all = _driver_rows(model, table["driver_id"].astype(str).to_numpy()[keep])
 
     net = copy.deepcopy(model.net)
-    tuned = replace(model, net=net)
-    act_all = (torch.as_tensor(accel[keep], dtype=torch.float32) - net.act_mean) / net.act_std
-    obs_all = net.normalise_obs(obs_all)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(config.seed)
-            generator = torch.Generator().manual_seed(config.seed)
+    tuned = replace(model, net=net, finetune_config=asdict(config))
+    styled = net.style is not None
+    tune_target = config.tune_target or not styled
+    if styled:
+        window_rows = _driver_rows(model, [segments[i].driver_id for i in which])
+        window_weights = torch.as_tensor(model.driver_weights[[model.driver_index(segments[i].driver_id) for i in which]], dtype=torch.float32)
+    anchor = _Anchor.from_table(model, table, (lambda ids: _driver_rows(model, ids)) if styled else None)
+    generator = torch.Generator().manual_seed(config.seed)
+    beta = model.config.nll_beta
+
+    def loss_fn() -> torch.Tensor:
+        loss = torch.zeros(())
+        idx = torch.randint(len(anchor.obs), (min(config.nll_batch, len(anchor.obs)),), generator=generator)
+        if styled:
+            speed, gap = unroll(tuned, net.style_table(window_rows), batch, weights=window_weights)
+            loss = loss + replay_loss(*replay_row_errors(speed, gap, batch), batch, config)
+            if config.nll_weight > 0:
+                mean, log_std = net.style(anchor.obs[idx], net.style_table(anchor.rows[idx]))
+                loss = loss + config.nll_weight * beta_nll(mean, log_std, anchor.act[idx], beta).mean()
+            if config.style_l2 > 0:
+                loss = loss + config.style_l2 * (net.style_table.weight**2).sum(dim=1).mean()
+        if tune_target:
+            speed, gap = unroll(tuned, None, batch)
+            loss = loss + replay_loss(*replay_row_errors(speed, gap, batch), batch, config)
+            if config.nll_weight > 0:
+                mean, log_std = net.target(anchor.obs[idx])
+                loss = loss + config.nll_weight * beta_nll(mean, log_std, anchor.act[idx], beta).mean()
+        return loss
+
+    for p in net.parameters():
+        p.requires_grad_(False)
+    groups = []
+    if styled:
+        groups.append({"params": list(net.style.policy.parameters()) + (list(net.style.shared.parameters()) if config.train_shared else []), "lr": config.lr})
+        if config.tune_styles:
+            groups.append({"params": list(net.style_table.parameters()), "lr": config.style_lr})
+    if tune_target:
+        groups.append({"params": list(net.target.policy.parameters()), "lr": config.lr})
+    for g in groups:
+        for p in g["params"]:
+            p.requires_grad_(True)
+    net.train()
+
+    def after(step: int) -> None:
+        if on_step is not None:
+            net.eval()
+            on_step(step, tuned)
             net.train()
-            net.style.shared.requires_grad_(config.train_shared)
-            params = list(net.style.policy.parameters()) + (list(net.style.shared.parameters()) if config.train_shared else [])
-            net.style_table.requires_grad_(config.tune_styles)
-            styles = list(net.style_table.parameters()) if config.tune_styles else []
-            opt = torch.optim.Adam([{"params": params, "lr": config.lr}, {"params": styles, "lr": config.style_lr}])
-            n_valid = batch.mask.sum()
-            for step in range(config.steps):
-                lr_scale = 0.5 * (1.0 + math.cos(math.pi * step / max(1, config.steps)))
-                opt.param_groups[0]["lr"], opt.param_groups[1]["lr"] = config.lr * lr_scale, config.style_lr * lr_scale
-                vectors = net.style_table(window_rows)
-                speed, gap = unroll(tuned, vectors, batch)
-                spacing_sq, speed_sq = replay_row_errors(speed, gap, batch)
-                err = spacing_sq + config.speed_weight * speed_sq
-                if config.window_rmse:
-                    loss = torch.sqrt(err.sum(dim=1) / batch.mask.sum(dim=1) + 1e-6).mean()
-                else:
-                    loss = err.sum() / n_valid
-                if config.nll_weight > 0:
-                    idx = torch.randint(len(obs_all), (min(config.nll_batch, len(obs_all)),), generator=generator)
-                    mean, log_std = net.style(obs_all[idx], net.style_table(rows_all[idx]))
-                    loss = loss + config.nll_weight * beta_nll(mean, log_std, act_all[idx], model.config.nll_beta).mean()
-                if config.style_l2 > 0:
-                    loss = loss + config.style_l2 * (net.style_table.weight**2).sum(dim=1).mean()
-                opt.zero_grad()
-                loss.backward()
-                torch.nn.utils.clip_grad_norm_([*params, *styles], config.clip)
-                opt.step()
-                if on_step is not None:
-                    net.eval()
-                    on_step(step, tuned)
-                    net.train()
-                if progress and (step % 10 == 0 or step == config.steps - 1):
-                    print(f"fine-tune step {step}: loss {loss.item():.4f}, spacing RMSE {math.sqrt((err.sum() / n_valid).item()):.3f} m", flush=True)
-            net.style.shared.requires_grad_(False)
-            net.style_table.requires_grad_(True)
+
+    try:
+        optimise(groups, loss_fn, steps=config.steps, clip=config.clip, seed=config.seed, progress="fine-tune" if progress else None, on_step=after)
     finally:
-        torch.set_num_threads(threads)
+        # As trained: θ_style moves only by Eq. 5, everything else learns by gradient.
+        for p in net.parameters():
+            p.requires_grad_(True)
+        if styled:
+            net.style.shared.requires_grad_(False)
     net.eval()
     return tuned
 

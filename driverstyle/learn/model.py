@@ -22,7 +22,7 @@ from torch import nn
 
 from driverstyle.learn.observation import FEATURE_NAMES, episode_codes, features_from_table, n_features
 from driverstyle.table import atomic_write
-from driverstyle.types import DriverstyleError, ModelFileError, UnknownDriverError
+from driverstyle.types import GAP_RANGE, DriverstyleError, ModelFileError, UnknownDriverError
 
 FORMAT_TAG = "driverstyle-model"
 FORMAT_VERSION = 1
@@ -58,6 +58,17 @@ class TrainConfig:
     restarts: int = 3  # n_styles only: independent runs (seeds seed, seed+1, …); the most likely grouping is kept
     batch_size: int = 256  # rows per minibatch
     history: int = 0  # previous rows of the episode in the observation
+    # Safety by construction: every action is capped so that the follower's next speed is one it
+    # could still stop from, after ``safe_reaction`` s, behind a leader braking at ``safe_decel``
+    # (Krauss's safe speed). With safe_reaction ≥ dt a follower cannot close a gap faster than it
+    # can stop, so leader replay never overlaps unless the leader brakes harder than that.
+    safety: bool = True
+    safe_decel: float = 4.0  # m/s², the leader's braking the follower must be able to match
+    safe_reaction: float = 0.5  # s, the follower's reaction time in the safe speed (≥ dt)
+    max_decel: float = 9.0  # m/s², the hardest a capped action brakes (SUMO's default emergencyDecel)
+    # Shrinkage of a driver's action towards the population policy's, by the amount of data:
+    # weight n / (n + shrink_rows) for a driver of n rows (see StyleBCModel.driver_weights); 0: none.
+    shrink_rows: int = 0
     log_std_min: float = -5.0  # clamp of the policy's log standard deviation, normalised accel units
     log_std_max: float = 2.0
     seed: int = 0  # seeds initialisation, shuffling and the warm-up's probes
@@ -66,13 +77,15 @@ class TrainConfig:
     def __post_init__(self) -> None:
         positive = ("style_dim", "epochs", "batch_size", "reselect_epochs", "restarts")
         bad = [f"{name}={getattr(self, name)!r}" for name in positive if not _is_int(getattr(self, name)) or getattr(self, name) < 1]
-        bad += [f"{name}={getattr(self, name)!r}" for name in ("warmup_epochs", "history", "seed") if not _is_int(getattr(self, name)) or getattr(self, name) < 0]
+        bad += [f"{name}={getattr(self, name)!r}" for name in ("warmup_epochs", "history", "seed", "shrink_rows") if not _is_int(getattr(self, name)) or getattr(self, name) < 0]
         if not self.shared_sizes or not all(_is_int(s) and s > 0 for s in (*self.shared_sizes, *self.policy_sizes)):
             bad.append(f"shared_sizes={self.shared_sizes!r} policy_sizes={self.policy_sizes!r}")
         if not 0.0 <= self.k <= 1.0:
             bad.append(f"k={self.k!r} (must be in [0, 1])")
         if not (self.lr > 0 and self.style_lr > 0 and self.style_init_std >= 0):
             bad.append(f"lr={self.lr!r} style_lr={self.style_lr!r} style_init_std={self.style_init_std!r}")
+        if not (self.safe_decel > 0 and self.safe_reaction > 0 and self.max_decel > 0):
+            bad.append(f"safe_decel={self.safe_decel!r} safe_reaction={self.safe_reaction!r} max_decel={self.max_decel!r} (all must be positive)")
         if not self.log_std_min < self.log_std_max:
             bad.append(f"log_std range [{self.log_std_min}, {self.log_std_max}]")
         if bad:
@@ -161,6 +174,42 @@ def beta_nll(mean: torch.Tensor, log_std: torch.Tensor, target: torch.Tensor, be
     return weight * gaussian_nll(mean, log_std, target)
 
 
+def safe_accel(speed, gap, leader_speed, *, dt: float, decel: float, reaction: float):
+    """The largest acceleration (m/s²) after which the follower can still stop behind its leader:
+    Krauss's safe speed v_safe = −b·τ + √((b·τ)² + v_l² + 2·b·gap) (b ``decel`` m/s², τ
+    ``reaction`` s) as the next speed. numpy arrays or torch tensors; +inf without a leader
+    (a NaN leader speed or a gap beyond GAP_RANGE)."""
+    xp = torch if isinstance(speed, torch.Tensor) else np
+    bt = decel * reaction
+    has_leader = (gap < GAP_RANGE) & (leader_speed == leader_speed)  # NaN ≠ NaN
+    lead = xp.where(has_leader, leader_speed, 0.0 * speed)
+    room = xp.where(has_leader, gap, 0.0 * speed).clip(min=0.0)
+    v_safe = xp.sqrt(bt * bt + lead * lead + 2.0 * decel * room) - bt
+    return xp.where(has_leader, (v_safe - speed) / dt, xp.inf + 0.0 * speed)
+
+
+def row_state(features):
+    """(speed, gap, leader speed) of the current row of observations (see observation.py)."""
+    speed, gap, relative = features[..., 0], features[..., 1], features[..., 2]
+    return speed, gap, speed + relative
+
+
+#: Driver index of a driver the model does not know: driven by the population (target) policy.
+POPULATION = -1
+
+
+def blended_policy(net: "StyleBCNet", x: torch.Tensor, rows: torch.Tensor | None, weights: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Normalised (mean, log_std) for normalised observations ``x``: the target policy moved by
+    ``weights`` (per row, 0…1) towards the style policy with rows ``rows`` of C."""
+    if rows is None or net.style is None or not bool((weights > 0).any()):
+        return net.target(x)
+    style = net.style(x, net.style_table(rows))
+    if bool((weights == 1).all()):
+        return style
+    target = net.target(x)
+    return tuple(t + weights * (s - t) for t, s in zip(target, style))
+
+
 class StyleBCNet(nn.Module):
     """Target policy, style policy, style table C and the normalisation, in one module.
 
@@ -247,6 +296,21 @@ class StyleBCModel:
     dt: float  # s, the table's time step
     idm_params: dict[str, dict[str, float]]  # driver id → its ``idm_*`` columns, when the table had them
     episode_rows: dict[tuple[str, str], int] = field(default_factory=dict)  # n_styles only: (driver_id, episode_id) → row of C
+    # Per driver, how far its action moves from the population (target) policy's towards its own
+    # style policy's: a = a_target + w·(a_style − a_target). 1 for a driver with plenty of data;
+    # less for one with little (shrinkage, see train.py); a driver the model does not know is
+    # driven by the population policy (w = 0). None: 1 for every driver.
+    driver_weights: np.ndarray | None = None
+    table_sha256: str | None = None  # content hash of the table the model was trained on
+    finetune_config: dict | None = None  # the closed-loop fine-tuning's settings, when it had one
+
+    def __post_init__(self) -> None:
+        if self.driver_weights is None:
+            object.__setattr__(self, "driver_weights", np.ones(len(self.driver_ids)))
+        weights = np.asarray(self.driver_weights, dtype=np.float64)
+        if weights.shape != (len(self.driver_ids),) or not np.all((weights >= 0) & (weights <= 1)):
+            raise DriverstyleError(f"driver_weights must be one value in [0, 1] per driver ({len(self.driver_ids)}); got shape {weights.shape}")
+        object.__setattr__(self, "driver_weights", weights)
 
     @property
     def uses_styles(self) -> bool:
@@ -277,41 +341,73 @@ class StyleBCModel:
             shown = ", ".join(self.driver_ids[:20]) + (", …" if len(self.driver_ids) > 20 else "")
             raise UnknownDriverError(f"unknown driver {driver_id!r}; the model knows {len(self.driver_ids)}: {shown}") from None
 
+    def knows(self, driver_id: str) -> bool:
+        """Whether the model has a style vector of its own for ``driver_id``."""
+        return str(driver_id) in self._positions
+
+    @property
+    def _positions(self) -> dict[str, int]:
+        cached = self.__dict__.get("_position_cache")
+        if cached is None or len(cached) != len(self.driver_ids):
+            cached = {d: i for i, d in enumerate(self.driver_ids)}
+            self.__dict__["_position_cache"] = cached
+        return cached
+
+    def lookup(self, driver_ids) -> np.ndarray:
+        """Index of each id in :attr:`driver_ids`, :data:`POPULATION` (−1) for a driver the model
+        does not know (driven by the population policy)."""
+        positions = self._positions
+        return np.array([positions.get(str(d), POPULATION) for d in driver_ids], dtype=np.int64)
+
+    def blend(self, driver_index, n: int) -> tuple[torch.Tensor | None, np.ndarray]:
+        """Rows of C and blend weights (see :attr:`driver_weights`) for ``n`` vehicles: ``(None,
+        zeros)`` without styles; a :data:`POPULATION` index takes weight 0."""
+        if driver_index is None or not self.uses_styles:
+            return None, np.zeros(n)
+        index = np.broadcast_to(np.asarray(driver_index, dtype=np.int64), (n,))
+        outside = index[(index < POPULATION) | (index >= len(self.driver_ids))]
+        if len(outside):
+            raise UnknownDriverError(f"driver index {int(outside[0])} is outside 0..{len(self.driver_ids) - 1} (the model knows {len(self.driver_ids)} drivers; {POPULATION} is the population)")
+        known = index >= 0
+        safe = np.where(known, index, 0)
+        return torch.as_tensor(self.driver_rows[safe]), np.where(known, self.driver_weights[safe], 0.0)
+
     def act(self, features: np.ndarray, driver_index: np.ndarray | int | None = None, sample: bool = False, rng: np.random.Generator | None = None) -> np.ndarray:
         """Accelerations (m/s², float64, one per row of ``features``) in one forward pass.
 
-        ``driver_index`` (per row, or one for all) picks each vehicle's driver; None, or a model
-        without styles (bc, gail), uses the style-free target policy (for infogail: its BC start). The mean action unless ``sample``, which draws
-        from the policy's Gaussian with ``rng``.
+        ``driver_index`` (per row, or one for all) picks each vehicle's driver; None, a
+        :data:`POPULATION` index or a model without styles (bc, gail) uses the style-free target
+        policy (for infogail: its BC start). The mean action unless ``sample``, which draws
+        from the policy's Gaussian with ``rng``; either way capped by :func:`safe_accel` when the
+        model was trained with ``safety``.
         """
         obs = np.asarray(features, dtype=np.float32)
         obs = obs[None, :] if obs.ndim == 1 else obs  # one vehicle
         if obs.ndim != 2 or obs.shape[1] != self.n_features:
             raise DriverstyleError(f"features must have {self.n_features} columns ({', '.join(FEATURE_NAMES)} × {self.config.history + 1} rows); got shape {np.shape(features)}")
-        obs = torch.from_numpy(obs)
-        rows = self._rows(driver_index, len(obs))
+        rows, weights = self.blend(driver_index, len(obs))
         device = self.net.obs_mean.device
         with torch.no_grad():
-            mean, log_std = self.net.predict(obs.to(device), None if rows is None else rows.to(device))
+            x = self.net.normalise_obs(torch.from_numpy(obs).to(device))
+            mean, log_std = blended_policy(self.net, x, rows, torch.as_tensor(weights, dtype=x.dtype))
             if sample:
                 rng = rng if rng is not None else np.random.default_rng()
                 noise = torch.as_tensor(rng.standard_normal(len(obs)), dtype=mean.dtype, device=device)
                 mean = mean + noise * log_std.exp()
-            accel = mean * self.net.act_std + self.net.act_mean
-        return accel.cpu().numpy().astype(np.float64)
+            accel = (mean * self.net.act_std + self.net.act_mean).cpu().numpy().astype(np.float64)
+        return self.cap(obs, accel)
 
-    def _rows(self, driver_index, n: int) -> torch.Tensor | None:
-        if driver_index is None or not self.uses_styles:
-            return None
-        index = np.broadcast_to(np.asarray(driver_index, dtype=np.int64), (n,))
-        outside = index[(index < 0) | (index >= len(self.driver_ids))]
-        if len(outside):
-            raise UnknownDriverError(f"driver index {int(outside[0])} is outside 0..{len(self.driver_ids) - 1} (the model knows {len(self.driver_ids)} drivers)")
-        return torch.as_tensor(self.driver_rows[index])
+    def cap(self, features: np.ndarray, accel: np.ndarray) -> np.ndarray:
+        """``accel`` capped by :func:`safe_accel` on the current rows of ``features`` (with ``safety``)."""
+        if not self.config.safety:
+            return accel
+        bound = safe_accel(*row_state(np.asarray(features, dtype=np.float64)), dt=self.dt, decel=self.config.safe_decel, reaction=self.config.safe_reaction)
+        return np.maximum(np.minimum(accel, bound), -self.config.max_decel)
 
     def act_rows(self, table: pd.DataFrame, driver_id: str | None) -> np.ndarray:
-        """Open-loop accelerations (m/s²) on a table's rows, as driver ``driver_id`` (ignored by bc)."""
-        index = None if not self.uses_styles or driver_id is None else self.driver_index(driver_id)
+        """Open-loop accelerations (m/s²) on a table's rows, as driver ``driver_id`` (ignored by
+        bc; a driver the model does not know takes the population policy)."""
+        index = None if not self.uses_styles or driver_id is None else self.lookup([driver_id])[0]
         return self.act(features_from_table(table, history=self.config.history), index)
 
     def episode_errors(self, table: pd.DataFrame, *, metric: str = "nll") -> pd.DataFrame:
@@ -364,6 +460,9 @@ def save(model: StyleBCModel, path: str | os.PathLike) -> None:
         "episode_rows": [[d, e, int(r)] for (d, e), r in model.episode_rows.items()],
         "dt": float(model.dt),
         "idm_params": {d: {k: float(v) for k, v in p.items()} for d, p in model.idm_params.items()},
+        "driver_weights": [float(w) for w in model.driver_weights],
+        "table_sha256": model.table_sha256,
+        "finetune_config": None if model.finetune_config is None else dict(model.finetune_config),
     }
     atomic_write(path, lambda tmp: torch.save(payload, tmp))
 
@@ -441,6 +540,9 @@ def _model_from_payload(payload: dict) -> StyleBCModel:
         dt=dt,
         idm_params=dict(_typed(payload, "idm_params", dict)),
         episode_rows=episode_rows,
+        driver_weights=np.asarray(payload.get("driver_weights", [1.0] * len(driver_ids)), dtype=np.float64),
+        table_sha256=payload.get("table_sha256"),
+        finetune_config=payload.get("finetune_config"),
     )
 
 
@@ -467,15 +569,17 @@ class NumpyPolicy:
 
     def __init__(self, model: StyleBCModel, driver_index: np.ndarray | None) -> None:
         net = model.net
-        rows = model._rows(driver_index, 1 if driver_index is None else len(np.atleast_1d(driver_index)))
-        policy = net.target if rows is None else net.style
+        rows, weights = model.blend(driver_index, 1 if driver_index is None else len(np.atleast_1d(driver_index)))
         as_np = lambda t: t.detach().cpu().numpy().astype(np.float32)  # noqa: E731
-        self._layers = lambda seq: [(as_np(m.weight).T, as_np(m.bias)) if isinstance(m, nn.Linear) else None for m in seq]
-        self.shared = self._layers(policy.shared)
-        self.policy = self._layers(policy.policy)
-        self.codes = None if rows is None else as_np(net.style_table.weight)[rows.numpy()]
+        layers = lambda seq: [(as_np(m.weight).T, as_np(m.bias)) if isinstance(m, nn.Linear) else None for m in seq]  # noqa: E731
+        # Only the policies some vehicle needs: the target one (weight < 1), the style one (weight > 0).
+        self.weights = weights.astype(np.float32)[:, None] if rows is not None else None
+        self.target = None if rows is not None and (weights == 1).all() else (layers(net.target.shared), layers(net.target.policy))
+        self.style = None if rows is None or not (weights > 0).any() else (layers(net.style.shared), layers(net.style.policy))
+        self.codes = None if self.style is None else as_np(net.style_table.weight)[rows.numpy()]
         self.obs_mean, self.obs_std = as_np(net.obs_mean), as_np(net.obs_std)
         self.act_mean, self.act_std = float(net.act_mean), float(net.act_std)
+        self.model = model
 
     @staticmethod
     def _run(layers, x: np.ndarray) -> np.ndarray:
@@ -485,8 +589,13 @@ class NumpyPolicy:
 
     def __call__(self, features: np.ndarray) -> np.ndarray:
         """Accelerations (m/s², float64) for ``features`` of the vehicles, in the fixed order."""
-        x = self._run(self.shared, (np.asarray(features, dtype=np.float32) - self.obs_mean) / self.obs_std)
-        if self.codes is not None:
-            x = np.concatenate([x, self.codes], axis=1)
-        mean = self._run(self.policy, x)[:, 0]
-        return mean.astype(np.float64) * self.act_std + self.act_mean
+        x = (np.asarray(features, dtype=np.float32) - self.obs_mean) / self.obs_std
+        mean = None
+        if self.style is not None:
+            shared, policy = self.style
+            mean = self._run(policy, np.concatenate([self._run(shared, x), self.codes], axis=1))[:, 0]
+        if self.target is not None:
+            shared, policy = self.target
+            target = self._run(policy, self._run(shared, x))[:, 0]
+            mean = target if mean is None else target + self.weights[:, 0] * (mean - target)
+        return self.model.cap(features, mean.astype(np.float64) * self.act_std + self.act_mean)

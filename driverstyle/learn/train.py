@@ -287,6 +287,8 @@ def train(table: pd.DataFrame, *, algo: str = "stylebc", n_styles: int | None = 
         dt=_time_step(table),
         idm_params=_idm_params(table),
         episode_rows={(d, e): int(r) for d, e, r in zip(data.episode_keys["driver_id"], data.episode_keys["episode_id"], episode_rows)} if unsupervised else {},
+        # Shrinkage only where each driver has its own vector.
+        driver_weights=None if unsupervised else driver_weights(np.bincount(data.driver_codes, minlength=len(data.driver_ids)), config),
     )
 
 
@@ -332,6 +334,12 @@ def _fit(data: TrainingData, *, algo: str, n_styles: int | None, config: TrainCo
     return net.to("cpu").eval(), episode_rows.cpu().numpy(), objective
 
 
+def driver_weights(rows_per_driver: np.ndarray, config: TrainConfig) -> np.ndarray:
+    """Each driver's blend weight (:attr:`StyleBCModel.driver_weights`) from its number of rows."""
+    n = np.asarray(rows_per_driver, dtype=np.float64)
+    return n / (n + config.shrink_rows) if config.shrink_rows else np.ones(len(n))
+
+
 def _driver_rows(data: TrainingData, episode_rows: np.ndarray, n_styles: int) -> np.ndarray:
     """Row of C per driver when driver ids were withheld: the row most of its episodes chose."""
     votes = np.zeros((len(data.driver_ids), n_styles), dtype=np.int64)
@@ -373,11 +381,11 @@ def _idm_params(table: pd.DataFrame) -> dict[str, dict[str, float]]:
 def accel_rmse_per_driver(model: StyleBCModel, table: pd.DataFrame) -> dict[str, float]:
     """Open-loop accel RMSE (m/s²) of ``model`` on each driver's rows of ``table``, sorted by id.
 
-    Each row is acted on as its own driver (bc: the one policy); a Style BC model raises
-    :class:`UnknownDriverError` for a driver it does not know.
+    Each row is acted on as its own driver (bc: the one policy); a driver a style model does not
+    know by its population policy.
     """
     codes, drivers = pd.factorize(table["driver_id"].astype(str), sort=True)
-    index = None if not model.uses_styles else np.array([model.driver_index(d) for d in drivers], dtype=np.int64)[codes]
+    index = None if not model.uses_styles else model.lookup(drivers)[codes]
     predicted = model.act(features_from_table(table, history=model.config.history), index)
     error = (predicted - table["accel"].to_numpy(dtype=np.float64)) ** 2
     finite = np.isfinite(error)
