@@ -1,4 +1,4 @@
-"""import: NGSIM files (the shared I-80 extract, hand-built original files in feet) and SUMO FCD
+"""import: NGSIM files (the I-80 extract shipped in data/, hand-built original files in feet) and SUMO FCD
 output, the latter checked against the rows the project's own SUMO adapter records for the same run."""
 
 import gzip
@@ -14,7 +14,8 @@ import pytest
 from driverstyle.importers import FOOT, NGSIM_COLUMNS, import_fcd, import_ngsim
 from driverstyle.types import ImportFormatError, TableError
 
-SHARED_NGSIM = Path(__file__).resolve().parents[2] / "shared/data/ngsim_i80_0400_0415_pairs.parquet"
+#: The NGSIM I-80 extract shipped in the repository (data/README.md): no test skips for want of it.
+NGSIM_I80 = Path(__file__).resolve().parents[1] / "data/ngsim_i80_0400_0415_pairs.parquet"
 
 
 def contract_error(table: pd.DataFrame) -> float:
@@ -33,14 +34,20 @@ def contract_error(table: pd.DataFrame) -> float:
 
 
 @pytest.fixture(scope="module")
-def shared():
-    if not SHARED_NGSIM.is_file():
-        pytest.skip(f"shared NGSIM extract not found at {SHARED_NGSIM} (expected beside the repository)")
-    return import_ngsim(SHARED_NGSIM)
+def i80():
+    return import_ngsim(NGSIM_I80)
 
 
-def test_shared_ngsim_extract(shared):
-    table, report = shared.table, shared.report
+def test_the_repository_ships_the_i80_extract_with_its_provenance():
+    import hashlib
+
+    readme = (NGSIM_I80.parent / "README.md").read_text(encoding="utf-8")
+    digest = hashlib.sha256(NGSIM_I80.read_bytes()).hexdigest()
+    assert f"sha256 `{digest}`" in readme and "public domain" in readme and "US Department of Transportation" in readme
+
+
+def test_i80_extract(i80):
+    table, report = i80.table, i80.report
     assert report["drivers"] >= 130 and table["driver_id"].nunique() == report["drivers"]
     assert table["speed"].notna().all() and (table["gap"] > 0).all()
     assert contract_error(table) < 1e-6
@@ -51,10 +58,10 @@ def test_shared_ngsim_extract(shared):
     firsts = table.groupby("episode_id")[["t", "position"]].first()
     assert (firsts == 0).all().all()
     assert table.groupby("episode_id").size().min() * 0.1 >= 5.0
-    summary = shared.summary()
+    summary = i80.summary()
     assert f"{report['drivers']} drivers" in summary and "\n" not in summary
     with pytest.raises(FrozenInstanceError):
-        shared.table = None
+        i80.table = None
 
 
 def _original_rows() -> pd.DataFrame:
@@ -173,8 +180,8 @@ def test_bad_ngsim_files_are_rejected_in_one_line(tmp_path, change, words):
     assert str(err.value).startswith(str(path)) and "\n" not in str(err.value)
 
 
-def test_metric_extract_missing_a_joined_leader_column(tmp_path, shared):
-    raw = pd.read_parquet(SHARED_NGSIM).head(2000)
+def test_metric_extract_missing_a_joined_leader_column(tmp_path):
+    raw = pd.read_parquet(NGSIM_I80).head(2000)
     path = tmp_path / "pairs.parquet"
     raw.drop(columns="preceding_vel").to_parquet(path)
     with pytest.raises(ImportFormatError, match=r"pairs.parquet: missing column\(s\) preceding_vel"):
@@ -336,6 +343,48 @@ def test_not_fcd_files_are_rejected_in_one_line(sumo_runs, tmp_path):
         assert str(err.value).startswith(str(path)) and "\n" not in str(err.value)
     with pytest.raises(ImportFormatError, match="no such file"):
         import_fcd(tmp_path / "missing.xml")
+
+
+BILLION_LAUGHS = """<?xml version="1.0"?>
+<!DOCTYPE fcd-export [
+  <!ENTITY lol "lol">
+  <!ENTITY lol1 "&lol;&lol;&lol;&lol;&lol;&lol;&lol;&lol;&lol;&lol;">
+  <!ENTITY lol2 "&lol1;&lol1;&lol1;&lol1;&lol1;&lol1;&lol1;&lol1;&lol1;&lol1;">
+  <!ENTITY lol3 "&lol2;&lol2;&lol2;&lol2;&lol2;&lol2;&lol2;&lol2;&lol2;&lol2;">
+  <!ENTITY lol9 "&lol3;&lol3;&lol3;&lol3;&lol3;&lol3;&lol3;&lol3;&lol3;&lol3;">
+]>
+<fcd-export><timestep time="0.00"><vehicle id="&lol9;" type="car" speed="1" pos="1" lane="a_0"/></timestep>
+<timestep time="0.10"><vehicle id="&lol9;" type="car" speed="1" pos="1.1" lane="a_0"/></timestep></fcd-export>
+"""
+EXTERNAL_ENTITY = """<?xml version="1.0"?>
+<!DOCTYPE fcd-export [<!ENTITY secret SYSTEM "file:///etc/passwd">]>
+<fcd-export><timestep time="0.00"><vehicle id="&secret;" type="car" speed="1" pos="1" lane="a_0"/></timestep></fcd-export>
+"""
+
+
+@pytest.mark.parametrize("text", [BILLION_LAUGHS, EXTERNAL_ENTITY], ids=["billion-laughs", "external-entity"])
+def test_fcd_with_entity_declarations_is_refused_in_one_line(tmp_path, text, capsys):
+    from driverstyle.cli import main
+
+    path = tmp_path / "bomb.fcd.xml"
+    path.write_text(text)
+    with pytest.raises(ImportFormatError, match="refused: the XML declares or references entities") as err:
+        import_fcd(path)
+    assert str(err.value).startswith(str(path)) and "\n" not in str(err.value)
+    packed = tmp_path / "bomb.fcd.xml.gz"
+    packed.write_bytes(gzip.compress(text.encode()))
+    assert main(["import", "fcd", str(packed), "--out", str(tmp_path / "fcd.parquet")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "refused" in err[0] and not (tmp_path / "fcd.parquet").exists()
+
+
+def test_one_module_per_format_and_the_old_imports_still_work():
+    import driverstyle.importers as package
+    from driverstyle.importers import fcd, ngsim
+
+    assert package.import_ngsim is ngsim.import_ngsim and package.import_fcd is fcd.import_fcd
+    assert package.NGSIM_COLUMNS is ngsim.NGSIM_COLUMNS and package.vtype_lengths is fcd.vtype_lengths
+    assert not hasattr(ngsim, "import_fcd") and not hasattr(fcd, "import_ngsim")
 
 
 def test_import_command(tmp_path, original_csv, capsys):
