@@ -1,10 +1,11 @@
-"""Real drivers to SUMO vehicle types: the shared NGSIM I-80 pairs → profiles.xml → a SUMO run.
+"""Real drivers to SUMO vehicle types: the NGSIM I-80 pairs → profiles.xml → a SUMO run.
 
-Imports the NGSIM extract, calibrates IDM per driver by leader replay (SUMO's IDM), writes one
+Imports the NGSIM extract shipped in the repository (data/ngsim_i80_0400_0415_pairs.parquet,
+public-domain US DOT data; provenance in data/README.md), calibrates IDM per driver by leader replay (SUMO's IDM), writes one
 vType per driver and one vTypeDistribution, then runs a plain `sumo` simulation of the
 car_following network whose vehicles draw their types from that distribution.
 
-    python demos/ngsim_profiles.py --out ngsim                 # all 142 drivers, a few minutes
+    python demos/ngsim_profiles.py                             # all 142 drivers into ngsim-out/, a few minutes
     python demos/ngsim_profiles.py --out tiny --drivers 3      # seconds
 """
 
@@ -18,15 +19,19 @@ from driverstyle.scenario import load_scenario
 from driverstyle.sim.sumo import sumo_binary
 from driverstyle.table import write_table
 
-SHARED = Path(__file__).resolve().parents[2] / "shared/data/ngsim_i80_0400_0415_pairs.parquet"
+#: The extract shipped in the repository (data/README.md).
+NGSIM_I80 = Path(__file__).resolve().parents[1] / "data/ngsim_i80_0400_0415_pairs.parquet"
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--out", type=Path, required=True)
-    ap.add_argument("--ngsim", type=Path, default=SHARED, help="an NGSIM file (original or metric extract)")
-    ap.add_argument("--drivers", type=int, default=None, help="only the first N drivers")
+    ap.add_argument("--out", type=Path, default=Path("ngsim-out"), help="output folder (default: ngsim-out)")
+    ap.add_argument("--ngsim", type=Path, default=NGSIM_I80,
+                    help="an NGSIM file, original or metric extract (default: the repository's data/ngsim_i80_0400_0415_pairs.parquet)")
+    ap.add_argument("--drivers", type=int, default=None, help="only the first N drivers (default: all)")
     args = ap.parse_args()
+    if args.drivers is not None and args.drivers < 1:
+        ap.error(f"--drivers must be a positive number of drivers, got {args.drivers}")
     args.out.mkdir(parents=True, exist_ok=True)
 
     # 1. NGSIM → the trajectory table (metres, bumper-to-bumper gaps, one episode per pair).
