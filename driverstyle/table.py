@@ -1,11 +1,12 @@
 """The trajectory table: the one reader, validator and writer every command uses.
 
 Parquet (CSV accepted on input and output by suffix). One row per vehicle per time step; the
-columns and their units are in :data:`driverstyle.types.REQUIRED_COLUMNS` and DESIGN.md.
+columns and their units are in :data:`driverstyle.types.REQUIRED_COLUMNS` and docs/ARCHITECTURE.md.
 """
 
 from __future__ import annotations
 
+import hashlib
 import os
 import tempfile
 from pathlib import Path
@@ -86,6 +87,30 @@ def validate_table(frame: pd.DataFrame, source: str = "table") -> pd.DataFrame:
     if bad.any():
         raise TableError(f"{source}: the time step varies within the episode at {_first_bad(frame, np.r_[False, bad])}")
     return frame
+
+
+def table_sha256(frame: pd.DataFrame) -> str:
+    """sha256 (hex) of a trajectory table's content, the same whichever file or order it came in.
+
+    The table is validated first (canonical dtypes, rows grouped by episode in time order); then
+    every column, by name in sorted order, is hashed as its name and its values: numbers as
+    float64 (so a CSV's integers hash as the Parquet's floats), booleans as bytes, anything else
+    as text. A model file stores it (``table_sha256``) so a later stage can tell whether it was
+    given the table the model learned from.
+    """
+    frame = validate_table(frame)
+    digest = hashlib.sha256()
+    for name in sorted(frame.columns, key=str):
+        column = frame[name]
+        digest.update(f"\0{name}\0".encode())
+        if pd.api.types.is_bool_dtype(column):
+            digest.update(b"b" + column.to_numpy(dtype=np.uint8).tobytes())
+        elif pd.api.types.is_numeric_dtype(column):
+            values = column.to_numpy(dtype=np.float64)
+            digest.update(b"f" + np.where(np.isnan(values), np.nan, values).tobytes())  # one NaN bit pattern
+        else:
+            digest.update(b"s" + "\x1f".join(column.astype(str)).encode())
+    return digest.hexdigest()
 
 
 def read_table(path: str | Path) -> pd.DataFrame:

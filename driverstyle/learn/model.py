@@ -247,6 +247,8 @@ class StyleBCModel:
     dt: float  # s, the table's time step
     idm_params: dict[str, dict[str, float]]  # driver id → its ``idm_*`` columns, when the table had them
     episode_rows: dict[tuple[str, str], int] = field(default_factory=dict)  # n_styles only: (driver_id, episode_id) → row of C
+    #: sha256 of the training table (driverstyle.table.table_sha256); None for files written before it was kept.
+    table_sha256: str | None = None
 
     @property
     def uses_styles(self) -> bool:
@@ -364,6 +366,7 @@ def save(model: StyleBCModel, path: str | os.PathLike) -> None:
         "episode_rows": [[d, e, int(r)] for (d, e), r in model.episode_rows.items()],
         "dt": float(model.dt),
         "idm_params": {d: {k: float(v) for k, v in p.items()} for d, p in model.idm_params.items()},
+        "table_sha256": model.table_sha256,
     }
     atomic_write(path, lambda tmp: torch.save(payload, tmp))
 
@@ -441,7 +444,14 @@ def _model_from_payload(payload: dict) -> StyleBCModel:
         dt=dt,
         idm_params=dict(_typed(payload, "idm_params", dict)),
         episode_rows=episode_rows,
+        table_sha256=_table_hash(payload.get("table_sha256")),  # absent from older files: None
     )
+
+
+def _table_hash(value) -> str | None:
+    if value is not None and not (isinstance(value, str) and len(value) == 64):
+        raise _Damaged(f"table_sha256 is {value!r}, not a sha256 hex digest")
+    return value
 
 
 def _typed(payload: dict, key: str, kind: type):

@@ -32,6 +32,7 @@ from tqdm.auto import tqdm
 
 from driverstyle.learn.model import ALGOS, TABLE_ALGOS, StyleBCModel, StyleBCNet, TrainConfig, beta_nll, style_errors
 from driverstyle.learn.observation import episode_codes, features_from_table
+from driverstyle.table import table_sha256
 from driverstyle.types import IDM_COLUMNS, DriverstyleError
 
 __all__ = ["StyleBCTrainer", "TrainConfig", "TrainingData", "accel_rmse_per_driver", "assign_episodes", "train"]
@@ -287,6 +288,7 @@ def train(table: pd.DataFrame, *, algo: str = "stylebc", n_styles: int | None = 
         dt=_time_step(table),
         idm_params=_idm_params(table),
         episode_rows={(d, e): int(r) for d, e, r in zip(data.episode_keys["driver_id"], data.episode_keys["episode_id"], episode_rows)} if unsupervised else {},
+        table_sha256=table_sha256(table),  # lets report (and others) tell the training table from another
     )
 
 
