@@ -237,16 +237,25 @@ def _cmd_batch(args) -> int:
 
 
 def _cmd_report(args) -> int:
-    from driverstyle.report import build_report
+    import warnings
 
-    page = build_report(
-        demos=Path(args.demos), model=Path(args.model),
-        profiles=Path(args.profiles) if args.profiles else None,
-        crosscheck=Path(args.crosscheck) if args.crosscheck else None,
-        out=Path(args.out), seed=args.seed, rollout_episodes=args.episodes,
-        bc_model=Path(args.bc_model) if args.bc_model else None, train_bc=not args.no_bc,
-        command=" ".join(["driverstyle", *sys.argv[1:]]),
-    )
+    from driverstyle.report import ReportWarning, build_report
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", ReportWarning)
+        page = build_report(
+            demos=Path(args.demos), model=Path(args.model),
+            profiles=Path(args.profiles) if args.profiles else None,
+            crosscheck=Path(args.crosscheck) if args.crosscheck else None,
+            out=Path(args.out), seed=args.seed, rollout_episodes=args.episodes,
+            bc_model=Path(args.bc_model) if args.bc_model else None, train_bc=not args.no_bc,
+            command=" ".join(["driverstyle", *sys.argv[1:]]),
+        )
+    for w in caught:  # the report's own warnings as one line each; any other as Python shows it
+        if issubclass(w.category, ReportWarning):
+            print(f"driverstyle report: warning: {w.message}", file=sys.stderr)
+        else:
+            warnings.showwarning(w.message, w.category, w.filename, w.lineno)
     print(f"wrote {page} and {page.with_name('report.json')}")
     return 0
 
@@ -398,15 +407,16 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("report", help="one HTML page over demonstrations, a model, its calibration and crosscheck",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--demos", required=True, help="the demonstrations table the model learned from")
+    p.add_argument("--demos", required=True, help="the demonstrations table the model learned from (another gives a warning)")
     p.add_argument("--model", required=True, help="model.pt from train")
     p.add_argument("--profiles", default=None, help="profiles.json (or .xml) from calibrate: adds the Calibration section")
     p.add_argument("--crosscheck", default=None, help="output folder of crosscheck: adds the cross-simulator section")
     bc = p.add_mutually_exclusive_group()
     bc.add_argument("--bc-model", default=None, help="plain BC model.pt; without it, BC is trained on --demos with the model's settings")
     bc.add_argument("--no-bc", action="store_true", help="no BC baseline")
-    p.add_argument("--episodes", type=int, default=3, help="rollout episodes per driver")
-    p.add_argument("--seed", type=int, default=0, help="seed of the rollouts")
+    p.add_argument("--episodes", type=int, default=3, help="rollout episodes per driver (free driving)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="seed of the rollouts, moved up until no rollout episode reuses a seed of the training table")
     p.add_argument("--out", required=True, help="output folder (index.html, report.json, figures)")
     p.set_defaults(func=_cmd_report)
 

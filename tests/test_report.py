@@ -3,7 +3,9 @@
 import json
 import re
 from html.parser import HTMLParser
+from pathlib import Path
 
+import pandas as pd
 import pytest
 
 from driverstyle.cli import main
@@ -170,3 +172,136 @@ def test_bad_input_exits_2_with_one_line(inputs, tmp_path, capsys, case):
     assert code == 2
     assert len(err.strip().splitlines()) == 1 and err.startswith("driverstyle report: error:")
     assert not (tmp_path / "out").exists()
+
+
+# --------------------------------------------------------------------------------------------
+# Out of sample, leader replay for recorded data, the training table's hash, the module split
+# --------------------------------------------------------------------------------------------
+
+
+def test_rollouts_use_no_seed_of_a_training_episode(inputs, full):
+    """The CLI defaults (seed 0, as generate's) would drive the training episodes again."""
+    from driverstyle.generate import episode_seed
+    from driverstyle.learn.model import load
+    from driverstyle.table import read_table
+
+    _, report = full
+    training = set(read_table(inputs / "demos.parquet")["seed"].astype(int))
+    repro = report["reproduction"]
+    assert repro["mode"] == "free driving" and repro["requested_seed"] == 0 and repro["out_of_sample"] is True
+    model = load(inputs / "model.pt")
+    # The seeds recorded are those drive() derives from the rollout seed, one per driver and episode...
+    assert repro["episode_seeds"] == {d: [episode_seed(repro["rollout_seed"], model.driver_index(d), 0)] for d in model.driver_ids}
+    used = {s for seeds in repro["episode_seeds"].values() for s in seeds}
+    assert len(used) == 3 and not used & training and repro["training_seeds"] == len(training) == 6
+    # ... and seed 0 itself would have replayed training episodes (the defect this guards against).
+    assert {episode_seed(0, model.driver_index(d), 0) for d in model.driver_ids} <= training
+    assert repro["rollout_seed"] != 0
+    text = (inputs / "full" / "index.html").read_text(encoding="utf-8")
+    assert "Out of sample" in text and f"the rollouts use seed {repro['rollout_seed']}" in text
+
+
+def test_table_sha256_is_the_content_whatever_the_file(inputs, tmp_path):
+    from driverstyle.learn.model import load
+    from driverstyle.table import read_table, table_sha256
+
+    table = read_table(inputs / "demos.parquet")
+    digest = table_sha256(table)
+    assert load(inputs / "model.pt").table_sha256 == digest  # train() kept it in the model file
+    table.to_csv(tmp_path / "demos.csv", index=False)
+    episodes = list(reversed(table["episode_id"].unique()))
+    shuffled = pd.concat([table[table["episode_id"] == e] for e in episodes])[list(reversed(table.columns))]
+    assert table_sha256(read_table(tmp_path / "demos.csv")) == table_sha256(shuffled) == digest
+    changed = table.copy()
+    changed.loc[5, "speed"] += 1e-9
+    assert table_sha256(changed) != digest
+    assert table_sha256(table.drop(columns="style")) != digest
+
+
+def test_report_warns_when_the_demos_are_not_the_training_table(inputs, tmp_path, capsys):
+    import torch
+
+    from driverstyle.learn.model import load
+    from driverstyle.table import read_table, write_table
+
+    other = tmp_path / "other.parquet"
+    table = read_table(inputs / "demos.parquet")
+    write_table(table[table["episode_id"].str.endswith("ep000")], other)
+    args = ["report", "--model", str(inputs / "model.pt"), "--episodes", "1", "--no-bc"]
+    assert main([*args, "--demos", str(other), "--out", str(tmp_path / "a")]) == 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("driverstyle report: warning:") and "is not the table" in err[0]
+    report = json.loads((tmp_path / "a" / "report.json").read_text())
+    assert report["checks"]["demos_is_training_table"] is False and len(report["warnings"]) == 1
+    assert report["reproduction"]["out_of_sample"] is None  # the other table's seeds say nothing about training
+    assert "Warning: " in (tmp_path / "a" / "index.html").read_text(encoding="utf-8")
+    # The training table itself: no warning.
+    assert main([*args, "--demos", str(inputs / "demos.parquet"), "--out", str(tmp_path / "b")]) == 0
+    assert capsys.readouterr().err == ""
+    assert json.loads((tmp_path / "b" / "report.json").read_text())["checks"]["demos_is_training_table"] is True
+    # A model file written before the hash was kept loads (as None) and cannot be checked: said so.
+    payload = torch.load(inputs / "model.pt", weights_only=True)
+    del payload["table_sha256"]
+    torch.save(payload, tmp_path / "old.pt")
+    assert load(tmp_path / "old.pt").table_sha256 is None
+    assert main(["report", "--model", str(tmp_path / "old.pt"), "--episodes", "1", "--no-bc", "--demos", str(inputs / "demos.parquet"),
+                 "--out", str(tmp_path / "c")]) == 0
+    assert "records no training-table hash" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def ngsim_report(tmp_path_factory):
+    """A Style BC model of two NGSIM drivers (the repository's I-80 extract) and its report."""
+    from driverstyle.importers import import_ngsim
+    from driverstyle.learn.model import TrainConfig, save
+    from driverstyle.learn.train import train
+    from driverstyle.table import write_table
+
+    root = tmp_path_factory.mktemp("ngsim_report")
+    table = import_ngsim(Path(__file__).resolve().parents[1] / "data/ngsim_i80_0400_0415_pairs.parquet").table
+    table = table[table["driver_id"].isin(sorted(table["driver_id"].unique())[:2])]
+    write_table(table, root / "ngsim.parquet")
+    save(train(table, config=TrainConfig(epochs=3), progress=False), root / "model.pt")
+    page = build_report(demos=root / "ngsim.parquet", model=root / "model.pt", out=root / "report", rollout_episodes=1)
+    return root, page, json.loads((page.parent / "report.json").read_text())
+
+
+def test_recorded_drivers_are_reproduced_by_leader_replay(ngsim_report):
+    from driverstyle.learn.model import load
+    from driverstyle.replay import leader_replay, replay_metrics
+    from driverstyle.table import read_table
+
+    root, page, report = ngsim_report
+    assert report["reproduction"]["mode"] == "leader replay" and report["reproduction"]["sources"] == ["ngsim"]
+    blocks = {b.get("title"): b for s in report["sections"] if s["id"] == "reproduction" for b in s["blocks"]}
+    assert "Leader replay, all drivers" in blocks and "Rollouts" not in blocks
+    per_driver = blocks["Per driver"]
+    columns = per_driver["columns"]
+    expected = replay_metrics(leader_replay(read_table(root / "ngsim.parquet"), model=load(root / "model.pt"), progress=False))
+    rows = {r[0]: dict(zip(columns, r)) for r in per_driver["rows"] if r[1] == "Style BC"}
+    assert set(rows) == set(expected.index)
+    for driver, m in expected.iterrows():
+        assert rows[driver]["spacing RMSE (m)"] == pytest.approx(m["spacing_rmse"], rel=1e-9)
+        assert rows[driver]["speed RMSE (m/s)"] == pytest.approx(m["speed_rmse"], rel=1e-9)
+        # Behind the recorded leader, the clone's mean speed is the recorded driver's within a few
+        # per cent (free driving in car_following showed +191 %).
+        assert abs(rows[driver]["avg speed err (%)"]) < 15
+    assert {r[1] for r in per_driver["rows"]} == {"Style BC", "BC"}
+    assert (page.parent / "fig_reproduction_replay.png").is_file()
+    assert [s["id"] for s in report["sections"]] == ["data", "reproduction", "embedding", "provenance"]
+
+
+def test_the_page_is_rendered_from_report_json_alone(full):
+    """The page module renders; it neither simulates nor trains (report.data does)."""
+    import subprocess
+    import sys
+
+    page, report = full
+    code = ("import json, sys; from driverstyle.report.page import render_html; "
+            f"html = render_html(json.load(open({str(page.parent / 'report.json')!r}, encoding='utf-8'))); "
+            f"assert html == open({str(page)!r}, encoding='utf-8').read(); "
+            "heavy = [m for m in sys.modules if m.split('.')[0] in ('libsumo', 'torch', 'matplotlib') "
+            "or m.startswith(('driverstyle.sim', 'driverstyle.drive', 'driverstyle.learn'))]; "
+            "assert not heavy, heavy")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-1500:]
