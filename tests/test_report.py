@@ -305,3 +305,56 @@ def test_the_page_is_rendered_from_report_json_alone(full):
             "assert not heavy, heavy")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert done.returncode == 0, done.stderr[-1500:]
+
+
+# --------------------------------------------------------------------------------------------
+# In a real browser (headless Chromium; required in CI)
+# --------------------------------------------------------------------------------------------
+
+
+def _browser_check():
+    """tests/check_report_browser.py as a module, and the browser it will drive (skip or fail without one)."""
+    import importlib.util
+    import os
+    import sys
+
+    module = sys.modules.get("check_report_browser")
+    if module is None:
+        spec = importlib.util.spec_from_file_location("check_report_browser", Path(__file__).with_name("check_report_browser.py"))
+        module = sys.modules["check_report_browser"] = importlib.util.module_from_spec(spec)  # dataclasses look it up
+        spec.loader.exec_module(module)
+    browser = module.find_browser()
+    if browser is None:
+        if os.environ.get("CI", "").lower() == "true":
+            pytest.fail(f"CI=true but {module.INSTALL_HINT}")
+        pytest.skip(module.INSTALL_HINT)
+    return module, browser
+
+
+def test_report_in_headless_chromium(full, tmp_path):
+    check, browser = _browser_check()
+    page, report = full
+    seen = check.check_page(page, browser=browser, screenshot=tmp_path / "shot.png")
+    assert seen.errors == []
+    figures = [b["file"] for s in report["sections"] for b in s["blocks"] if b["type"] == "figure"]
+    assert [i["src"] for i in seen.images] == figures and seen.unloaded == []
+    assert all(i["naturalWidth"] >= 600 for i in seen.images)
+    assert seen.sections == [s["id"] for s in report["sections"]]
+    assert seen.sections == ["data", "reproduction", "timeseries", "embedding", "calibration", "crosscheck", "provenance"]
+    assert seen.title == report["title"] and (tmp_path / "shot.png").read_bytes()[:8] == PNG_MAGIC
+
+
+def test_the_browser_check_sees_a_missing_figure_and_a_script_error(full, tmp_path):
+    import shutil
+
+    check, browser = _browser_check()
+    page, _ = full
+    broken = tmp_path / "report"
+    shutil.copytree(page.parent, broken)
+    (broken / "fig_embedding.png").unlink()
+    html = (broken / "index.html").read_text(encoding="utf-8")
+    (broken / "index.html").write_text(html.replace("</body>", "<script>console.error('boom'); notDefined();</script></body>"), encoding="utf-8")
+    seen = check.check_page(broken / "index.html", browser=browser)
+    assert seen.unloaded == ["fig_embedding.png"]
+    assert any("boom" in e for e in seen.errors) and any("notDefined" in e for e in seen.errors)
+    assert any("fig_embedding.png" in e for e in seen.errors)
