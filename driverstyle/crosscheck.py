@@ -3,7 +3,7 @@
 For each driver: (a) leader replay, the same scripted leader in both simulators, the follower
 being the learned policy with that driver's embedding and, where the model knows them, the
 driver's true IDM parameters (the expert); (b) free ``car_following`` episodes in both
-simulators from the same seeded initial conditions. Writes ``DIR/crosscheck.json`` (DESIGN.md).
+simulators from the same seeded initial conditions. Writes ``DIR/crosscheck.json`` (format: docs/ARCHITECTURE.md).
 """
 
 from __future__ import annotations

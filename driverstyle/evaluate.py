@@ -35,7 +35,7 @@ def idm_accel_rmse(profiles: dict[str, IDMParams], table: pd.DataFrame) -> dict[
 
 
 def evaluate(model_path: str | Path, table: pd.DataFrame, *, progress: bool = True) -> list[dict]:
-    """One object per driver, as ``evaluate --json`` prints them (DESIGN.md)."""
+    """One object per driver, as ``evaluate --json`` prints them (docs/ARCHITECTURE.md)."""
     model_path = Path(model_path)
     if model_path.suffix.lower() == ".json":
         profiles = load_profiles(model_path)

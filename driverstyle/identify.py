@@ -25,7 +25,7 @@ METHODS: tuple[str, ...] = ("nll", "replay")
 
 
 def identify(model, table: pd.DataFrame, *, method: str = "nll") -> list[dict]:
-    """One object per episode: ``episode_id, driver_id, style, score, top`` (DESIGN.md)."""
+    """One object per episode: ``episode_id, driver_id, style, score, top`` (docs/ARCHITECTURE.md)."""
     if not model.uses_styles:  # Style BC's vectors, or InfoGAIL's codes
         raise DriverstyleError(f"identify needs a model with style vectors (this one is {model.algo}); train with --algo stylebc")
     if method not in METHODS:

@@ -41,7 +41,7 @@ _PARAM_NAMES = tuple(f.name for f in fields(IDMParams))
 
 
 def load_style_file(path: str | Path) -> dict[str, Style]:
-    """Styles from a TOML file with ``[styles.<name>]`` tables (DESIGN.md's format)."""
+    """Styles from a TOML file with ``[styles.<name>]`` tables (the format of docs/ARCHITECTURE.md)."""
     path = Path(path)
     raw = read_toml(path, StyleError, "style file")
     tables = raw.get("styles")

@@ -19,7 +19,7 @@ class DriverstyleError(Exception):
 
 
 class TableError(DriverstyleError):
-    """A trajectory table that is unreadable or breaks the contract of DESIGN.md."""
+    """A trajectory table that is unreadable or breaks the contract of docs/ARCHITECTURE.md."""
 
 
 class ImportFormatError(TableError):
@@ -48,7 +48,7 @@ class SimulationError(DriverstyleError):
 
 
 # --------------------------------------------------------------------------------------------
-# The trajectory table (DESIGN.md)
+# The trajectory table (docs/ARCHITECTURE.md)
 # --------------------------------------------------------------------------------------------
 
 #: Required columns and their kinds: "str", "float" or "int".
