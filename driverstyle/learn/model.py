@@ -301,7 +301,8 @@ class StyleBCModel:
     # less for one with little (shrinkage, see train.py); a driver the model does not know is
     # driven by the population policy (w = 0). None: 1 for every driver.
     driver_weights: np.ndarray | None = None
-    table_sha256: str | None = None  # content hash of the table the model was trained on
+    #: sha256 of the training table (driverstyle.table.table_sha256); None for files written before it was kept.
+    table_sha256: str | None = None
     finetune_config: dict | None = None  # the closed-loop fine-tuning's settings, when it had one
 
     def __post_init__(self) -> None:
@@ -541,9 +542,15 @@ def _model_from_payload(payload: dict) -> StyleBCModel:
         idm_params=dict(_typed(payload, "idm_params", dict)),
         episode_rows=episode_rows,
         driver_weights=np.asarray(payload.get("driver_weights", [1.0] * len(driver_ids)), dtype=np.float64),
-        table_sha256=payload.get("table_sha256"),
+        table_sha256=_table_hash(payload.get("table_sha256")),  # absent from older files: None
         finetune_config=payload.get("finetune_config"),
     )
+
+
+def _table_hash(value) -> str | None:
+    if value is not None and not (isinstance(value, str) and len(value) == 64):
+        raise _Damaged(f"table_sha256 is {value!r}, not a sha256 hex digest")
+    return value
 
 
 def _typed(payload: dict, key: str, kind: type):

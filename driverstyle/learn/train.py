@@ -32,6 +32,7 @@ from tqdm.auto import tqdm
 
 from driverstyle.learn.model import ALGOS, TABLE_ALGOS, StyleBCModel, StyleBCNet, TrainConfig, beta_nll, style_errors
 from driverstyle.learn.observation import episode_codes, features_from_table
+from driverstyle.table import table_sha256
 from driverstyle.types import IDM_COLUMNS, DriverstyleError
 
 __all__ = ["StyleBCTrainer", "TrainConfig", "TrainingData", "accel_rmse_per_driver", "assign_episodes", "train"]
@@ -289,6 +290,7 @@ def train(table: pd.DataFrame, *, algo: str = "stylebc", n_styles: int | None = 
         episode_rows={(d, e): int(r) for d, e, r in zip(data.episode_keys["driver_id"], data.episode_keys["episode_id"], episode_rows)} if unsupervised else {},
         # Shrinkage only where each driver has its own vector.
         driver_weights=None if unsupervised else driver_weights(np.bincount(data.driver_codes, minlength=len(data.driver_ids)), config),
+        table_sha256=table_sha256(table),  # lets report (and others) tell the training table from another
     )
 
 
