@@ -1,7 +1,7 @@
 """``car_following`` as a gymnasium environment over SUMO (libsumo), for RL experts and baselines.
 
-``gymnasium.make("driverstyle/CarFollowing-v0")`` once driverstyle is installed (the id is
-registered through gymnasium's plugin entry point, ``driverstyle.envs:register_envs``).
+``gymnasium.make("driverstyle/CarFollowing-v0")`` after ``import driverstyle`` (which registers
+the id, :func:`driverstyle.register_envs`).
 
 - observation: the policy's features of the ego's current row (:mod:`driverstyle.learn.observation`):
   speed m/s, gap m (200 without a leader), leader speed − speed m/s, has_leader 0/1;
@@ -25,21 +25,15 @@ import gymnasium
 import numpy as np
 from gymnasium import spaces
 
+from driverstyle import ENV_ID  # noqa: F401 - the id's home is the package, kept here for importers
 from driverstyle.learn.observation import FEATURE_NAMES, features_from_arrays
 from driverstyle.scenario import DEFAULT_SCENARIO, load_scenario
 from driverstyle.sim.base import FollowerState
 from driverstyle.sim.sumo import SumoSim
 from driverstyle.types import GAP_RANGE, POLICY_VTYPE_IDM
 
-ENV_ID = "driverstyle/CarFollowing-v0"
 ACCEL_RANGE = (-9.0, 5.0)  # m/s²: SUMO's emergency deceleration to well above any style's a
 COLLISION_REWARD = -10.0
-
-
-def register_envs() -> None:
-    """gymnasium's plugin hook: register :data:`ENV_ID`."""
-    if ENV_ID not in gymnasium.registry:
-        gymnasium.register(id=ENV_ID, entry_point="driverstyle.envs:CarFollowingEnv")
 
 
 class CarFollowingEnv(gymnasium.Env):

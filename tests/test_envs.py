@@ -1,13 +1,19 @@
 """car_following as a gymnasium environment over SUMO."""
 
+import re
+import subprocess
+import sys
 import warnings
+from pathlib import Path
 
 import gymnasium
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-from driverstyle.envs import ENV_ID, CarFollowingEnv, register_envs
+from driverstyle.envs import ENV_ID, CarFollowingEnv
+
+README = Path(__file__).resolve().parents[1] / "README.md"
 
 
 def test_passes_gymnasiums_env_checker_without_warnings():
@@ -19,8 +25,38 @@ def test_passes_gymnasiums_env_checker_without_warnings():
     env.close()  # idempotent
 
 
+def _readme_gymnasium_example() -> str:
+    section = README.read_text().split("## A gymnasium environment over SUMO", 1)[1].split("\n## ", 1)[0]
+    blocks = re.findall(r"```python\n(.*?)```", section, flags=re.S)
+    assert len(blocks) == 1, "the README's gymnasium section has one python example"
+    return blocks[0]
+
+
+def test_the_readmes_gymnasium_lines_work_in_a_fresh_interpreter():
+    # A fresh interpreter: nothing registered by this test process (or by another test) helps.
+    code = _readme_gymnasium_example()
+    assert 'gymnasium.make("driverstyle/CarFollowing-v0"' in code
+    done = subprocess.run([sys.executable, "-c", code + "\nprint('speed', obs[0], 'reward', reward)"],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.startswith("speed ")
+
+
+def test_import_driverstyle_registers_cheaply_and_a_reimport_is_harmless():
+    code = (
+        "import sys, importlib, gymnasium, driverstyle\n"
+        "assert driverstyle.ENV_ID in gymnasium.registry\n"
+        "heavy = [m for m in ('torch', 'libsumo', 'pandas', 'driverstyle.envs') if m in sys.modules]\n"
+        "assert not heavy, heavy\n"
+        "importlib.reload(driverstyle); driverstyle.register_envs()\n"
+        "print(sorted(k for k in gymnasium.registry if k.startswith('driverstyle/')))\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "['driverstyle/CarFollowing-v0']" and "already" not in done.stderr
+
+
 def test_registered_id_and_seeded_resets_give_identical_episodes():
-    register_envs()
     runs = []
     for _ in range(2):
         env = gymnasium.make(ENV_ID, duration=2.0)
