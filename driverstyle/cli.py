@@ -13,15 +13,55 @@ import sys
 from pathlib import Path
 
 from driverstyle import __version__
+from driverstyle.ranges import COUNT, COUNT_OR_ZERO, FRACTION, NON_NEGATIVE, POSITIVE, SEED, Range
 
 EXIT_BAD_INPUT = 2
+EXIT_RUNS_FAILED = 1  # batch: the grid ran, but some of its runs failed (the summary is written)
+
+
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """``--help`` with each flag's default once: not after a help text that states its own
+    default, nor for flags without one (``None``, a switch's ``False``)."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if "(default:" in text or action.default is None or action.default is False or action.default == argparse.SUPPRESS:
+            return text
+        return super()._get_help_string(action)
 
 
 class _Parser(argparse.ArgumentParser):
-    """argparse that reports usage errors as one line and exit status 2."""
+    """argparse that reports usage errors as one line and exit status 2; every command's
+    ``--help`` shows the defaults (once) by :class:`_HelpFormatter`."""
+
+    def __init__(self, *args, **kwargs):
+        kwargs["formatter_class"] = _HelpFormatter
+        super().__init__(*args, **kwargs)
 
     def error(self, message: str):  # pragma: no cover - exercised through the CLI tests
         self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message}\n")
+
+
+def _in(valid: Range):
+    """An argparse ``type``: the flag's value if it lies in ``valid``. argparse's message names
+    the flag as typed (``argument --episodes: must be a whole number ≥ 1, got '0'``)."""
+
+    def parse(text: str):
+        try:
+            return valid.parse(text)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+
+    parse.__name__ = valid.describe()
+    return parse
+
+
+def _env_steps(text: str) -> int:
+    """``--env-steps``: more steps than the critic's warm-up takes, so that PPO updates at least once."""
+    from driverstyle.learn.gail import AdversarialConfig
+
+    config = AdversarialConfig()
+    return _in(Range(integer=True, low=config.critic_warmup * config.rollout_steps + 1))(text)
 
 
 def _cmd_generate(args) -> int:
@@ -92,6 +132,8 @@ def _cmd_train(args) -> int:
         if args.env_steps is not None:
             adversarial["env_steps"] = args.env_steps
         if args.algo == "infogail":
+            if args.styles is not None and args.styles < 2:
+                raise DriverstyleError(f"--styles must be a whole number ≥ 2 with --algo infogail (its latent codes), got {args.styles}")
             adversarial["n_codes"] = args.styles if args.styles is not None else _n_labelled_styles(table)
         elif args.styles is not None:
             raise DriverstyleError("--styles N goes with --algo stylebc (N style vectors) or infogail (N latent codes), not gail")
@@ -233,6 +275,11 @@ def _cmd_batch(args) -> int:
     counts = summary["status"].value_counts().to_dict()
     print(f"wrote {Path(args.out) / 'summary.parquet'}: {len(summary)} runs, "
           + ", ".join(f"{n} {status}" for status, n in sorted(counts.items())))
+    failed = counts.get("failed", 0)
+    if failed:
+        print(f"driverstyle batch: {failed} of {len(summary)} runs failed; their errors are in the summary's 'error' column",
+              file=sys.stderr)
+        return EXIT_RUNS_FAILED
     return 0
 
 
@@ -264,16 +311,15 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"driverstyle {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
-    p = sub.add_parser("generate", help="record styled IDM expert drivers in a SUMO scenario",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = sub.add_parser("generate", help="record styled IDM expert drivers in a SUMO scenario")
     p.add_argument("--scenario", default="car_following", help="built-in scenario name or a folder with scenario.toml")
     group = p.add_mutually_exclusive_group()
     group.add_argument("--styles", help="comma-separated built-in styles (default: aggressive,conservative,keep_speed)")
     group.add_argument("--style-file", help="TOML file with [styles.<name>] tables; all its styles are generated")
-    p.add_argument("--drivers-per-style", type=int, default=4, help="drivers drawn per style")
-    p.add_argument("--episodes", type=int, default=5, help="episodes per driver")
-    p.add_argument("--duration", type=float, default=20.0, help="episode length, s")
-    p.add_argument("--seed", type=int, default=0, help="seed of every random choice")
+    p.add_argument("--drivers-per-style", type=_in(COUNT), default=4, help="drivers drawn per style")
+    p.add_argument("--episodes", type=_in(COUNT), default=5, help="episodes per driver")
+    p.add_argument("--duration", type=_in(POSITIVE), default=20.0, help="episode length, s")
+    p.add_argument("--seed", type=_in(SEED), default=0, help="seed of every random choice")
     p.add_argument("--out", required=True, help="output table (.parquet or .csv)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_generate)
@@ -287,49 +333,47 @@ def build_parser() -> argparse.ArgumentParser:
     from driverstyle.learn.model import ALGOS, TrainConfig
 
     defaults = TrainConfig()
-    p = sub.add_parser("train", help="learn Style BC (one embedding per driver) or plain BC from a table",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = sub.add_parser("train", help="learn Style BC (one embedding per driver) or plain BC from a table")
     p.add_argument("table", help="trajectory table (.parquet or .csv)")
     p.add_argument("--out", required=True, help="model file to write (model.pt)")
     p.add_argument("--algo", choices=ALGOS, default="stylebc",
                    help="stylebc, bc: from the table; gail, infogail: BC, then adversarial imitation in SUMO")
-    p.add_argument("--styles", type=int, default=None, metavar="N",
+    p.add_argument("--styles", type=_in(COUNT), default=None, metavar="N",
                    help="stylebc: N style vectors chosen per episode by Eq. 6, instead of one per driver id; "
                         "infogail: N latent codes (default: the styles the table names)")
-    p.add_argument("--env-steps", type=int, default=None,
+    p.add_argument("--env-steps", type=_env_steps, default=None,
                    help="gail, infogail: simulator steps of rollouts, 0.1 s each, more than 2000 (default: 100000)")
     p.add_argument("--scenario", default=None, help="gail, infogail: the scenario they learn in (default: car_following)")
     p.add_argument("--finetune-replay", action="store_true",
                    help="stylebc: then fine-tune the style policy in closed loop by a differentiable leader replay "
                         "of the table (for real drivers; benchmarked with --history 10)")
-    p.add_argument("--finetune-steps", type=int, default=40, help="optimiser steps of --finetune-replay")
-    p.add_argument("--style-dim", type=int, default=defaults.style_dim, help="d, length of a style vector")
-    p.add_argument("--shared-sizes", type=int, nargs="+", default=list(defaults.shared_sizes), metavar="W",
+    p.add_argument("--finetune-steps", type=_in(COUNT), default=40, help="optimiser steps of --finetune-replay")
+    p.add_argument("--style-dim", type=_in(COUNT), default=defaults.style_dim, help="d, length of a style vector")
+    p.add_argument("--shared-sizes", type=_in(COUNT), nargs="+", default=list(defaults.shared_sizes), metavar="W",
                    help="widths of the shared layers θ")
-    p.add_argument("--policy-sizes", type=int, nargs="+", default=list(defaults.policy_sizes), metavar="W",
+    p.add_argument("--policy-sizes", type=_in(COUNT), nargs="+", default=list(defaults.policy_sizes), metavar="W",
                    help="hidden widths of the policy layers ω")
-    p.add_argument("--k", type=float, default=defaults.k, help="Eq. 5 soft update: θ_style ← k·θ_style + (1−k)·θ_target")
-    p.add_argument("--lr", type=float, default=defaults.lr, help="learning rate of the networks")
-    p.add_argument("--style-lr", type=float, default=defaults.style_lr, help="learning rate of the style vectors")
-    p.add_argument("--epochs", type=int, default=defaults.epochs, help="passes over the table")
-    p.add_argument("--batch-size", type=int, default=defaults.batch_size, help="rows per minibatch")
-    p.add_argument("--history", type=int, default=defaults.history, help="previous rows in the observation")
-    p.add_argument("--seed", type=int, default=defaults.seed, help="seed of initialisation and shuffling")
+    p.add_argument("--k", type=_in(FRACTION), default=defaults.k, help="Eq. 5 soft update: θ_style ← k·θ_style + (1−k)·θ_target")
+    p.add_argument("--lr", type=_in(POSITIVE), default=defaults.lr, help="learning rate of the networks")
+    p.add_argument("--style-lr", type=_in(POSITIVE), default=defaults.style_lr, help="learning rate of the style vectors")
+    p.add_argument("--epochs", type=_in(COUNT), default=defaults.epochs, help="passes over the table")
+    p.add_argument("--batch-size", type=_in(COUNT), default=defaults.batch_size, help="rows per minibatch")
+    p.add_argument("--history", type=_in(COUNT_OR_ZERO), default=defaults.history, help="previous rows in the observation")
+    p.add_argument("--seed", type=_in(SEED), default=defaults.seed, help="seed of initialisation and shuffling")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_train)
 
-    p = sub.add_parser("drive", help="drive SUMO vehicles with a learned driver's style (libsumo)",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = sub.add_parser("drive", help="drive SUMO vehicles with a learned driver's style (libsumo)")
     p.add_argument("model", help="model file from train")
     who = p.add_mutually_exclusive_group(required=True)
     who.add_argument("--driver", help="one driver id the model knows")
     who.add_argument("--style", help="every driver of this style")
     who.add_argument("--all", action="store_true", help="every driver the model knows")
     p.add_argument("--scenario", default="car_following", help="built-in scenario name or folder")
-    p.add_argument("--episodes", type=int, default=5, help="episodes per driver")
-    p.add_argument("--duration", type=float, default=20.0, help="episode length, s")
-    p.add_argument("--seed", type=int, default=1, help="seed of the episodes' traffic")
-    p.add_argument("--controlled", type=int, default=1, help="vehicles per simulation driven by the policy")
+    p.add_argument("--episodes", type=_in(COUNT), default=5, help="episodes per driver")
+    p.add_argument("--duration", type=_in(POSITIVE), default=20.0, help="episode length, s")
+    p.add_argument("--seed", type=_in(SEED), default=1, help="seed of the episodes' traffic")
+    p.add_argument("--controlled", type=_in(COUNT), default=1, help="vehicles per simulation driven by the policy")
     p.add_argument("--sample", action="store_true", help="sample actions instead of the mean")
     p.add_argument("--out", required=True, help="rollouts table (.parquet or .csv)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -341,15 +385,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print a JSON list, one object per driver")
     p.set_defaults(func=_cmd_evaluate)
 
-    p = sub.add_parser("crosscheck", help="the same learned drivers in highway-env and in SUMO",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = sub.add_parser("crosscheck", help="the same learned drivers in highway-env and in SUMO")
     p.add_argument("model", help="model.pt from train")
     who = p.add_mutually_exclusive_group()
     who.add_argument("--driver", help="one driver id (default: every driver)")
     who.add_argument("--style", help="every driver of this style")
-    p.add_argument("--episodes", type=int, default=5, help="free car_following episodes per driver and simulator")
-    p.add_argument("--duration", type=float, default=20.0, help="free episode length, s")
-    p.add_argument("--seed", type=int, default=2, help="seed of the episodes and the replayed leader")
+    p.add_argument("--episodes", type=_in(COUNT), default=5, help="free car_following episodes per driver and simulator")
+    p.add_argument("--duration", type=_in(POSITIVE), default=20.0, help="free episode length, s")
+    p.add_argument("--seed", type=_in(SEED), default=2, help="seed of the episodes and the replayed leader")
     p.add_argument("--out", required=True, help="output folder (crosscheck.json, episodes.parquet)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_crosscheck)
@@ -362,42 +405,38 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print a JSON list, one object per episode")
     p.set_defaults(func=_cmd_identify)
 
-    p = sub.add_parser("import", help="real or simulated trajectories (NGSIM, SUMO FCD) into the table",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = sub.add_parser("import", help="real or simulated trajectories (NGSIM, SUMO FCD) into the table")
     p.add_argument("format", choices=("ngsim", "fcd"), help="input format")
     p.add_argument("file", help="NGSIM trajectory file or extract (.csv/.txt/.parquet), or SUMO FCD (.xml/.xml.gz)")
     p.add_argument("--out", required=True, help="output table (.parquet or .csv)")
-    p.add_argument("--min-duration", type=float, default=5.0, help="ngsim: drop leader-follower pairs shorter than this, s")
+    p.add_argument("--min-duration", type=_in(NON_NEGATIVE), default=5.0, help="ngsim: drop leader-follower pairs shorter than this, s")
     p.add_argument("--period", default=None, help="ngsim: qualifier of the driver ids (default: from the file name)")
     p.add_argument("--by", choices=("vehicle", "type"), default="vehicle", help="fcd: one driver per vehicle or per vType")
     p.add_argument("--vtypes", default=None, help="fcd: routes/additional file with the vTypes' lengths")
     p.set_defaults(func=_cmd_import)
 
-    p = sub.add_parser("calibrate", help="fit IDM per driver by leader replay; write SUMO vTypes (+ profiles.json)",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = sub.add_parser("calibrate", help="fit IDM per driver by leader replay; write SUMO vTypes (+ profiles.json)")
     p.add_argument("table", help="trajectory table with leaders (.parquet or .csv)")
     p.add_argument("--out", required=True, help="profiles.xml to write; profiles.json goes beside it")
     p.add_argument("--pooled", action="store_true", help="one parameter set for all drivers")
     p.add_argument("--fit-delta", action="store_true", help="fit the IDM exponent too (default: δ = 4)")
-    p.add_argument("--workers", type=int, default=None, help="parallel processes (default: all cores)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the optimiser")
+    p.add_argument("--workers", type=_in(COUNT), default=None, help="parallel processes (default: all cores)")
+    p.add_argument("--seed", type=_in(SEED), default=0, help="seed of the optimiser")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_calibrate)
 
-    p = sub.add_parser("batch", help="a grid of generate or drive runs on local cores or Ray",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = sub.add_parser("batch", help="a grid of generate or drive runs on local cores or Ray")
     p.add_argument("grid", help="grid file (TOML), see demos/grid_example.toml")
     p.add_argument("--out", required=True, help="output folder; complete runs already there are skipped")
     p.add_argument("--backend", choices=("local", "ray"), default="local",
                    help="local: a process per run; ray: Ray tasks (pip install 'driverstyle[ray]')")
     p.add_argument("--address", default=None, help="ray: address of an existing cluster (default: a local instance)")
-    p.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 1)), help="runs at once")
-    p.add_argument("--timeout", type=float, default=600.0, help="seconds a run may take before it is killed")
+    p.add_argument("--workers", type=_in(COUNT), default=max(1, (os.cpu_count() or 1)), help="runs at once")
+    p.add_argument("--timeout", type=_in(POSITIVE), default=600.0, help="seconds a run may take before it is killed")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_batch)
 
-    p = sub.add_parser("report", help="one HTML page over demonstrations, a model, its calibration and crosscheck",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = sub.add_parser("report", help="one HTML page over demonstrations, a model, its calibration and crosscheck")
     p.add_argument("--demos", required=True, help="the demonstrations table the model learned from")
     p.add_argument("--model", required=True, help="model.pt from train")
     p.add_argument("--profiles", default=None, help="profiles.json (or .xml) from calibrate: adds the Calibration section")
@@ -405,14 +444,14 @@ def build_parser() -> argparse.ArgumentParser:
     bc = p.add_mutually_exclusive_group()
     bc.add_argument("--bc-model", default=None, help="plain BC model.pt; without it, BC is trained on --demos with the model's settings")
     bc.add_argument("--no-bc", action="store_true", help="no BC baseline")
-    p.add_argument("--episodes", type=int, default=3, help="rollout episodes per driver")
-    p.add_argument("--seed", type=int, default=0, help="seed of the rollouts")
+    p.add_argument("--episodes", type=_in(COUNT), default=3, help="rollout episodes per driver")
+    p.add_argument("--seed", type=_in(SEED), default=0, help="seed of the rollouts")
     p.add_argument("--out", required=True, help="output folder (index.html, report.json, figures)")
     p.set_defaults(func=_cmd_report)
 
     p = sub.add_parser("demo", help="the whole pipeline on the built-in scenario at a small size")
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--seed", type=int, default=0, help="seed of every random choice (default: 0)")
+    p.add_argument("--seed", type=_in(SEED), default=0, help="seed of every random choice (default: 0)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_cmd_demo)
     return parser

@@ -7,7 +7,7 @@ columns and their units are in :data:`driverstyle.types.REQUIRED_COLUMNS` and DE
 from __future__ import annotations
 
 import os
-import tempfile
+import secrets
 from pathlib import Path
 
 import numpy as np
@@ -61,11 +61,17 @@ def validate_table(frame: pd.DataFrame, source: str = "table") -> pd.DataFrame:
     frame["lane"] = frame["lane"].astype("int64")
     if (frame["speed"] < 0).any():
         raise TableError(f"{source}: column 'speed' is negative at {_first_bad(frame, (frame['speed'] < 0).to_numpy())}")
-    gap = frame["gap"].to_numpy()
-    bad = gap < 0
-    if bad.any():
-        raise TableError(f"{source}: column 'gap' is negative at {_first_bad(frame, bad)}")
-    bad = np.isnan(gap) != np.isnan(frame["leader_speed"].to_numpy())
+    gap, leader_speed = frame["gap"].to_numpy(), frame["leader_speed"].to_numpy()
+    # NaN is "no leader"; an infinite gap or leader speed is neither a leader nor its absence.
+    for col, values in (("gap", gap), ("leader_speed", leader_speed)):
+        bad = np.isinf(values)
+        if bad.any():
+            raise TableError(f"{source}: column {col!r} is infinite at {_first_bad(frame, bad)}; "
+                             "give a finite value, or NaN for no leader")
+        bad = values < 0
+        if bad.any():
+            raise TableError(f"{source}: column {col!r} is negative at {_first_bad(frame, bad)}")
+    bad = np.isnan(gap) != np.isnan(leader_speed)
     if bad.any():
         raise TableError(f"{source}: 'gap' and 'leader_speed' must be NaN together (no leader), not at {_first_bad(frame, bad)}")
 
@@ -114,11 +120,25 @@ def check_output_path(path: str | Path, suffixes: tuple[str, ...] = SUFFIXES) ->
     return path
 
 
+def _new_temp_file(folder: Path, name: str) -> Path:
+    """An empty, new file ``folder/.name.<random>.part`` with the mode the user's umask gives
+    (0644 under umask 022), as any file the user writes would get; ``tempfile.mkstemp`` would
+    make it 0600, which the rename then gives the output."""
+    for _ in range(100):
+        tmp = folder / f".{name}.{secrets.token_hex(6)}.part"
+        try:
+            os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+        except FileExistsError:
+            continue
+        return tmp
+    raise FileExistsError(f"{folder}: no free temporary name for {name}")
+
+
 def atomic_write(path: str | Path, write) -> Path:
-    """Call ``write(tmp_path)`` then rename onto ``path``: a killed run leaves no half file."""
+    """Call ``write(tmp_path)`` then rename onto ``path``: a killed run leaves no half file.
+    The output's mode is the one the user's umask gives a new file."""
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent if str(path.parent) else ".")
-    os.close(fd)
+    tmp = _new_temp_file(path.parent if str(path.parent) else Path("."), path.name)
     try:
         write(Path(tmp))
         os.replace(tmp, path)

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 import os
+import zipfile
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
@@ -377,10 +378,15 @@ def load(path: str | os.PathLike) -> StyleBCModel:
     path = Path(path)
     if not path.is_file():
         raise ModelFileError(f"{path}: no such model file; write one with `driverstyle train TABLE --out {path.name}`")
+    # torch.save writes a zip archive; anything else (text, random bytes) is named as such here,
+    # rather than by torch's multi-line advice about weights_only.
+    if not zipfile.is_zipfile(path):
+        raise ModelFileError(f"{path}: not a driverstyle model file (not the zip archive `driverstyle train` writes)")
     try:
         payload = torch.load(path, weights_only=True, map_location="cpu")
-    except Exception as exc:  # torch raises many kinds for foreign bytes, pickles and zips
-        raise ModelFileError(f"{path}: not a driverstyle model ({_one_line(exc)}); give a file written by `driverstyle train`") from None
+    except Exception:  # noqa: BLE001 - torch raises many kinds for foreign zips and pickled objects
+        raise ModelFileError(f"{path}: not a driverstyle model file (a zip archive that is not plain torch tensors); "
+                             "give a file written by `driverstyle train`") from None
     if not isinstance(payload, dict) or payload.get("format") != FORMAT_TAG:
         raise ModelFileError(f"{path}: not a driverstyle model (no {FORMAT_TAG!r} tag); give a file written by `driverstyle train`")
     if payload.get("version") != FORMAT_VERSION:
