@@ -16,12 +16,15 @@ A grid file (TOML) names the job, the fixed settings and the parameter axes::
     ego_speed = [22.0, 25.0]             # m/s at t = 0
     leader_speed = [24.0, 27.0]          # m/s at t = 0
 
-Each run has a stable id (a hash of its parameters) and its own folder ``DIR/runs/<id>/`` with
+Each run has a stable id (a hash of its parameters, the SHA-256 of its model and style files
+among them) and its own folder ``DIR/runs/<id>/`` with
 ``table.parquet`` and ``metrics.json``, both written atomically, ``metrics.json`` last: a run is
 complete when its ``metrics.json`` is. Every run gets its own process (libsumo runs one
 simulation per process, and a crash inside SUMO takes only that run's process with it); a run
 that raises, dies or overruns ``timeout`` is retried once, then recorded as failed, and the others
-go on. Re-running the same grid into the same folder skips the complete runs (resume).
+go on; on Ray, the timeout counts from the run's start, not its submission. Re-running the same
+grid into the same folder skips the complete runs (resume). Every value is checked by
+:func:`load_grid` before any run starts.
 ``DIR/summary.parquet`` holds one row per run: parameters, metrics, status, error, wall time.
 """
 
@@ -43,8 +46,10 @@ import pandas as pd
 from tqdm.auto import tqdm
 
 from driverstyle.metrics import group_stats
+from driverstyle.ranges import COUNT, COUNT_OR_ZERO, NON_NEGATIVE, POSITIVE, SEED, Range
 from driverstyle.scenario import load_scenario
-from driverstyle.table import atomic_write, write_table
+from driverstyle.styles import resolve_styles
+from driverstyle.table import atomic_write, file_sha256, write_table
 from driverstyle.tomlfile import read_toml
 from driverstyle.types import DriverstyleError
 
@@ -57,7 +62,24 @@ SCENARIO_AXES = {
 }
 #: Axes that are arguments of the job itself.
 JOB_AXES = {"seed", "duration", "episodes", "drivers_per_style"}
+#: The valid range of every numeric setting a grid may give, checked before any run starts.
+SETTING_RANGES: dict[str, Range] = {
+    "episodes": COUNT,
+    "drivers_per_style": COUNT,
+    "controlled": COUNT,
+    "seed": SEED,
+    "duration": POSITIVE,  # s, and within the scenario's road
+    "background_count": COUNT_OR_ZERO,  # vehicles
+    "ego_speed": NON_NEGATIVE,  # m/s
+    "leader_speed": NON_NEGATIVE,  # m/s
+    "leader_gap": POSITIVE,  # m
+}
+#: Grid settings whose value names a file: the run's id includes the file's content (its SHA-256),
+#: so a file rewritten in place (a model retrained into the same model.pt) is not taken as done.
+FILE_SETTINGS = ("model", "style_file")
 RETRIES = 1
+#: Written by a Ray task as it starts: the run's timeout counts from then, not from submission.
+STARTED_MARK = "started"
 
 
 class GridError(DriverstyleError):
@@ -94,8 +116,50 @@ def _job_drive(params: dict, scenario) -> pd.DataFrame:
     return drive(model, all_drivers=not any(who.values()), scenario=scenario, progress=False, **who, **kwargs).table
 
 
-#: The jobs a grid may name: a function (parameters, scenario) → trajectory table.
-JOBS: dict[str, Callable[[dict, object], pd.DataFrame]] = {"generate": _job_generate, "drive": _job_drive}
+@dataclass(frozen=True)
+class Job:
+    """What a grid's ``job`` names: a function (parameters, scenario) → trajectory table, and the
+    settings it takes (in ``[fixed]``, an axis or ``[[runs]]``) besides the scenario's own axes."""
+
+    run: Callable[[dict, object], pd.DataFrame]
+    settings: tuple[str, ...]
+
+
+#: The jobs a grid may name.
+JOBS: dict[str, Job] = {
+    "generate": Job(_job_generate, ("styles", "style_file", "drivers_per_style", "episodes", "duration", "seed")),
+    "drive": Job(_job_drive, ("driver", "style", "episodes", "duration", "seed", "controlled")),
+}
+
+
+def _check_settings(path: Path, where: str, settings: dict, allowed: list[str]) -> None:
+    """Unknown keys and values out of range, named with where they are and what is valid."""
+    for key, value in settings.items():
+        if key not in allowed:
+            raise GridError(f"{path}: {where} has unknown key {key!r}; valid: {', '.join(allowed)}")
+        if key in SETTING_RANGES and not SETTING_RANGES[key].contains(value):
+            raise GridError(f"{path}: {where} {key} = {value!r} is out of range; valid: {SETTING_RANGES[key].describe()}")
+
+
+def _check_run(path: Path, params: dict) -> None:
+    """What only the combined parameters tell: the scenario, the duration on its road, the styles."""
+    try:
+        sc = _scenario_of(params)
+        if "duration" in params:
+            if params["duration"] > sc.max_duration():
+                raise GridError(f"{path}: duration = {params['duration']!r} is out of range; valid: "
+                                f"{Range(integer=False, low=0.0, high=sc.max_duration(), low_open=True).describe()} s "
+                                f"on the road of scenario {sc.name}")
+            sc.check_duration(params["duration"])
+        styles = params.get("styles")
+        if styles is not None and not (isinstance(styles, list) and all(isinstance(x, str) for x in styles)):
+            raise GridError(f"{path}: styles = {styles!r} must be a list of style names, e.g. [\"aggressive\", \"keep_speed\"]")
+        if styles is not None or "style_file" in params:
+            resolve_styles(styles, params.get("style_file"))
+    except GridError:
+        raise
+    except DriverstyleError as exc:
+        raise GridError(f"{path}: {exc}") from None
 
 
 def load_grid(path: str | Path) -> tuple[str, list[Run]]:
@@ -109,7 +173,11 @@ def load_grid(path: str | Path) -> tuple[str, list[Run]]:
     unknown = sorted(set(raw) - known)
     if unknown:
         raise GridError(f"{path}: unknown key {unknown[0]!r}; valid: {', '.join(sorted(known))}")
+    for section in ("fixed", "axes"):
+        if not isinstance(raw.get(section, {}), dict):
+            raise GridError(f"{path}: [{section}] must be a table of settings")
     fixed = dict(raw.get("fixed", {}))
+    _check_settings(path, "[fixed]", fixed, sorted({"scenario", *JOBS[job].settings, *SCENARIO_AXES}))
     if "model" in raw:
         model = Path(raw["model"])
         model = model if model.is_absolute() else (path.parent / model)
@@ -118,6 +186,11 @@ def load_grid(path: str | Path) -> tuple[str, list[Run]]:
         fixed["model"] = str(model.resolve())
     elif job == "drive":
         raise GridError(f"{path}: a drive grid needs model = \"model.pt\"")
+    for key in FILE_SETTINGS:
+        if key in fixed:
+            if not Path(fixed[key]).is_file():
+                raise GridError(f"{path}: {key} {fixed[key]!r} not found")
+            fixed[f"{key}_sha256"] = file_sha256(fixed[key])
     axes = raw.get("axes", {})
     valid_axes = sorted(JOB_AXES | set(SCENARIO_AXES) | {"scenario"})
     for name, values in axes.items():
@@ -125,7 +198,13 @@ def load_grid(path: str | Path) -> tuple[str, list[Run]]:
             raise GridError(f"{path}: unknown axis {name!r}; valid: {', '.join(valid_axes)}")
         if not isinstance(values, list) or not values:
             raise GridError(f"{path}: axis {name!r} must be a non-empty list, got {values!r}")
+        for value in values:
+            _check_settings(path, f"axis {name!r}:", {name: value}, valid_axes)
     mode = raw.get("mode", "product")
+    ignored = "runs" if mode == "product" else "axes" if mode == "list" else None
+    if ignored in raw:
+        raise GridError(f"{path}: mode = {mode!r} does not use [{'[runs]' if ignored == 'runs' else 'axes'}]; "
+                        "[axes] go with mode = \"product\", [[runs]] with mode = \"list\"")
     if mode == "product":
         names = sorted(axes)
         combos = [dict(zip(names, values)) for values in itertools.product(*(axes[n] for n in names))]
@@ -133,17 +212,18 @@ def load_grid(path: str | Path) -> tuple[str, list[Run]]:
         combos = [dict(r) for r in raw.get("runs", [])]
         if not combos:
             raise GridError(f"{path}: mode = \"list\" needs [[runs]] tables")
-        for combo in combos:
+        for i, combo in enumerate(combos):
             bad = sorted(set(combo) - set(valid_axes))
             if bad:
                 raise GridError(f"{path}: [[runs]] has unknown axis {bad[0]!r}; valid: {', '.join(valid_axes)}")
+            _check_settings(path, f"[[runs]] #{i + 1}:", combo, valid_axes)
     else:
         raise GridError(f"{path}: mode {mode!r} is unknown; valid: product, list")
     scenario = raw.get("scenario", "car_following")
     runs = []
     for combo in combos:
         params = {"job": job, "scenario": scenario, **fixed, **combo}
-        _scenario_of(params)  # unknown scenario or bad override: refuse before anything starts
+        _check_run(path, params)  # unknown scenario, bad override, duration, styles: refuse before anything starts
         runs.append(Run(run_id(params), params))
     if len({r.run_id for r in runs}) != len(runs):
         raise GridError(f"{path}: two runs have the same parameters")
@@ -160,11 +240,13 @@ def _scenario_of(params: dict):
     return sc.with_overrides(overrides) if overrides else sc
 
 
-def _perform(run: Run, folder: Path) -> None:
-    """Do one run: write its table, then its metrics (the completion mark). Raises on failure."""
+def _perform(run: Run, folder: Path, job: Job | None = None) -> None:
+    """Do one run: write its table, then its metrics (the completion mark). Raises on failure.
+    ``job`` defaults to the one the run names in :data:`JOBS`."""
     t0 = time.perf_counter()
     folder.mkdir(parents=True, exist_ok=True)
-    table = JOBS[run.params["job"]](run.params, _scenario_of(run.params))
+    job = job or JOBS[run.params["job"]]
+    table = job.run(run.params, _scenario_of(run.params))
     write_table(table, folder / "table.parquet")
     stats = group_stats(table.assign(style="all"), by="style")[0]
     metrics = {k: stats[k] for k in ("episodes", "avg_speed", "mean_gap", "total_distance", "collisions")}
@@ -204,8 +286,10 @@ def run_batch(
     instance of ``workers`` CPUs when no address is given.
     """
     job, runs = load_grid(grid)
-    if workers < 1:
-        raise GridError(f"workers must be ≥ 1, got {workers}")
+    if not COUNT.contains(workers):
+        raise GridError(f"workers must be {COUNT.describe()}, got {workers!r}")
+    if not POSITIVE.contains(timeout):
+        raise GridError(f"timeout must be {POSITIVE.describe()} of seconds, got {timeout!r}")
     if backend not in ("local", "ray"):
         raise GridError(f"unknown backend {backend!r}; valid: local, ray")
     out = Path(out)
@@ -279,18 +363,27 @@ def _run_ray(pending: list, out: Path, records: dict, bar, *, workers: int, time
         ray.init(address=address, num_cpus=None if address else workers, include_dashboard=False,
                  log_to_driver=False, configure_logging=False)
     # Ray's own retries are off: a failed run is retried once here, like the local backend.
-    task = ray.remote(num_cpus=1, max_retries=0)(_perform)
+    task = ray.remote(num_cpus=1, max_retries=0)(_perform_started)
     limit = workers if address is None else max(workers, len(pending))
-    running: dict = {}
+    running: dict = {}  # ref → run, attempt, when this process saw the run start (None: queued)
     try:
         while pending or running:
             while pending and len(running) < limit:
                 run, attempt = pending.pop(0)
-                running[task.remote(run, out / "runs" / run.run_id)] = (run, attempt, time.perf_counter())
+                folder = out / "runs" / run.run_id
+                folder.mkdir(parents=True, exist_ok=True)
+                (folder / STARTED_MARK).unlink(missing_ok=True)
+                # The job goes with the task: a Ray worker imports driverstyle afresh, and would
+                # not see jobs registered in JOBS at run time (the local backend forks and does).
+                running[task.remote(run, folder, JOBS[run.params["job"]])] = [run, attempt, None]
             ready, _ = ray.wait(list(running), num_returns=1, timeout=0.2)
+            now = time.perf_counter()
             for ref in list(running):
                 run, attempt, started = running[ref]
-                elapsed = time.perf_counter() - started
+                if started is None and (ref in ready or (out / "runs" / run.run_id / STARTED_MARK).exists()):
+                    # Queued until now (a busy cluster): its time starts here, on this clock.
+                    running[ref][2] = started = now
+                elapsed = 0.0 if started is None else now - started
                 if ref in ready:
                     try:
                         ray.get(ref)
@@ -309,6 +402,13 @@ def _run_ray(pending: list, out: Path, records: dict, bar, *, workers: int, time
     finally:
         if started_here:
             ray.shutdown()
+
+
+def _perform_started(run: Run, folder: Path, job: Job) -> None:
+    """A Ray task: mark the run started (its timeout counts from here), then :func:`_perform`."""
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / STARTED_MARK).touch()
+    _perform(run, folder, job)
 
 
 def _write_summary(runs: list[Run], records: dict[str, dict], out: Path) -> pd.DataFrame:
