@@ -27,7 +27,7 @@ from tqdm.auto import tqdm
 
 from driverstyle.idm import sumo_idm_next_speed
 from driverstyle.replay import Segment, leader_replay, replay_metrics, replay_segments
-from driverstyle.table import atomic_write
+from driverstyle.table import atomic_write, validate_table
 from driverstyle.types import DriverstyleError, IDMParams
 
 #: Search bounds: name → (low, high).
@@ -139,6 +139,7 @@ def calibrate(
     progress: bool = True,
 ) -> list[Profile]:
     """Fit IDM per driver of ``table`` (or one set for all with ``pooled``); check it in SUMO."""
+    table = validate_table(table, "the table given to calibrate()")  # the CLI's checks, for Python callers too
     segments = replay_segments(table)
     if not segments:
         raise DriverstyleError("the table has no episode that follows one leader for 5 s or more; calibration needs leaders")

@@ -18,6 +18,7 @@ from driverstyle.idm import sumo_idm_next_speed
 from driverstyle.metrics import episode_stats
 from driverstyle.replay import leader_replay, replay_metrics, replay_segments
 from driverstyle.types import IDM_COLUMNS, IDMParams, UnknownDriverError
+from driverstyle.table import validate_table
 
 
 def idm_accel_rmse(profiles: dict[str, IDMParams], table: pd.DataFrame) -> dict[str, float]:
@@ -36,6 +37,7 @@ def idm_accel_rmse(profiles: dict[str, IDMParams], table: pd.DataFrame) -> dict[
 
 def evaluate(model_path: str | Path, table: pd.DataFrame, *, progress: bool = True) -> list[dict]:
     """One object per driver, as ``evaluate --json`` prints them (DESIGN.md)."""
+    table = validate_table(table, "the table given to evaluate()")  # the CLI's checks, for Python callers too
     model_path = Path(model_path)
     if model_path.suffix.lower() == ".json":
         profiles = load_profiles(model_path)

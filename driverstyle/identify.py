@@ -19,6 +19,7 @@ import numpy as np
 import pandas as pd
 
 from driverstyle.types import DriverstyleError
+from driverstyle.table import validate_table
 
 TOP = 5
 METHODS: tuple[str, ...] = ("nll", "replay")
@@ -26,6 +27,7 @@ METHODS: tuple[str, ...] = ("nll", "replay")
 
 def identify(model, table: pd.DataFrame, *, method: str = "nll") -> list[dict]:
     """One object per episode: ``episode_id, driver_id, style, score, top`` (DESIGN.md)."""
+    table = validate_table(table, "the table given to identify()")  # the CLI's checks, for Python callers too
     if not model.uses_styles:  # Style BC's vectors, or InfoGAIL's codes
         raise DriverstyleError(f"identify needs a model with style vectors (this one is {model.algo}); train with --algo stylebc")
     if method not in METHODS:

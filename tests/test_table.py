@@ -1,10 +1,14 @@
 """The trajectory table's reader and validator."""
 
+import os
+import re
+import stat
+
 import numpy as np
 import pandas as pd
 import pytest
 
-from driverstyle.table import read_table, validate_table, write_table
+from driverstyle.table import atomic_write, read_table, validate_table, write_table
 from driverstyle.types import TableError
 
 
@@ -62,3 +66,71 @@ def test_failed_write_leaves_nothing(tmp_path):
     with pytest.raises(TableError):
         write_table(table().drop(columns="speed"), out)
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize(
+    "change, words",
+    [
+        (lambda t: t.assign(gap=[30, np.inf, 30, 30, 30]), "'gap' is infinite at row 1"),
+        (lambda t: t.assign(leader_speed=[20, 20, np.inf, 20, 20]), "'leader_speed' is infinite at row 2"),
+        (lambda t: t.assign(leader_speed=[20, 20, -1, 20, 20]), "'leader_speed' is negative at row 2"),
+        (lambda t: t.assign(gap=[30, -np.inf, 30, 30, 30]), "'gap' is infinite at row 1"),
+    ],
+)
+def test_infinite_gaps_and_leader_speeds_are_refused(change, words):
+    with pytest.raises(TableError, match=re.escape(words)):
+        validate_table(change(table()), "x.parquet")
+
+
+def test_no_leader_is_still_nan_gap_and_nan_leader_speed():
+    t = table().assign(gap=[30, np.nan, 30, 30, 30], leader_speed=[20, np.nan, 20, 20, 20])
+    assert validate_table(t, "x")["gap"].isna().sum() == 1
+
+
+def _entry_points():
+    """Every public function that takes a table, called with a bad one (the model is never reached)."""
+    from driverstyle.calibrate import calibrate
+    from driverstyle.evaluate import evaluate
+    from driverstyle.identify import identify
+    from driverstyle.learn.finetune import finetune_replay
+    from driverstyle.learn.gail import train_adversarial
+    from driverstyle.learn.train import train
+
+    return {
+        "train": lambda t: train(t, progress=False),
+        "train_adversarial": lambda t: train_adversarial(t, algo="gail", progress=False),
+        "finetune_replay": lambda t: finetune_replay(None, t),
+        "calibrate": lambda t: calibrate(t, progress=False),
+        "evaluate": lambda t: evaluate("model.pt", t, progress=False),
+        "identify": lambda t: identify(None, t),
+    }
+
+
+@pytest.mark.parametrize("name", ["train", "train_adversarial", "finetune_replay", "calibrate", "evaluate", "identify"])
+@pytest.mark.parametrize(
+    "change, words",
+    [
+        # One NaN speed used to turn train's normalisation into NaN without a word.
+        (lambda t: t.assign(speed=[20, np.nan, 20, 20, 20]), "column 'speed' has NaN or inf at row 1"),
+        (lambda t: t.assign(gap=[30, np.inf, 30, 30, 30]), "column 'gap' is infinite at row 1"),
+        (lambda t: t.assign(leader_speed=[20, 20, np.inf, 20, 20]), "column 'leader_speed' is infinite at row 2"),
+    ],
+)
+def test_the_python_api_checks_its_table_as_the_cli_does(name, change, words):
+    with pytest.raises(TableError) as err:
+        _entry_points()[name](change(table()))
+    assert str(err.value).startswith(f"the table given to {name}(): {words}")
+
+
+@pytest.mark.parametrize("umask, mode", [(0o022, 0o644), (0o027, 0o640), (0o077, 0o600)])
+def test_outputs_get_the_mode_the_umask_gives(tmp_path, umask, mode):
+    old = os.umask(umask)
+    try:
+        write_table(table(), tmp_path / "t.parquet")
+        atomic_write(tmp_path / "note.txt", lambda tmp: tmp.write_text("x"))
+        (tmp_path / "plain.txt").write_text("x")  # what an ordinary write gets
+    finally:
+        os.umask(old)
+    for name in ("t.parquet", "note.txt", "plain.txt"):
+        assert stat.S_IMODE((tmp_path / name).stat().st_mode) == mode, name
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["note.txt", "plain.txt", "t.parquet"]  # no temporary left

@@ -40,6 +40,7 @@ from driverstyle.learn.model import StyleBCModel, beta_nll
 from driverstyle.learn.observation import features_from_table
 from driverstyle.replay import Segment, replay_segments
 from driverstyle.types import GAP_RANGE, DriverstyleError, UnknownDriverError
+from driverstyle.table import validate_table
 
 __all__ = ["FinetuneConfig", "ReplayBatch", "finetune_replay", "replay_errors", "unroll"]
 
@@ -175,6 +176,7 @@ def finetune_replay(model: StyleBCModel, table: pd.DataFrame, *, config: Finetun
 
     ``on_step(step, model)``, when given, is called after every optimiser step with the model
     being tuned (e.g. to follow a validation error); it must not change the model."""
+    table = validate_table(table, "the table given to finetune_replay()")  # the CLI's checks, for Python callers too
     config = config if config is not None else FinetuneConfig()
     if model.algo != "stylebc":
         raise DriverstyleError(f"replay fine-tuning needs a Style BC model (this one is {model.algo})")

@@ -39,6 +39,7 @@ from driverstyle.learn.ppo import PPO, Critic, PPOConfig, Rollout, gaussian_log_
 from driverstyle.learn.train import TrainingData, _seeded, _time_step, train
 from driverstyle.scenario import DEFAULT_SCENARIO
 from driverstyle.types import DriverstyleError
+from driverstyle.table import validate_table
 
 
 
@@ -139,6 +140,7 @@ def train_adversarial(
     progress: bool = True,
 ) -> AdversarialResult:
     """GAIL or InfoGAIL from a validated trajectory table whose time step is the scenario's."""
+    table = validate_table(table, "the table given to train_adversarial()")  # the CLI's checks, for Python callers too
     if algo not in ADVERSARIAL_ALGOS:
         raise DriverstyleError(f"unknown adversarial algorithm {algo!r}; choose one of: {', '.join(ADVERSARIAL_ALGOS)}")
     config = config if config is not None else TrainConfig()

@@ -33,6 +33,7 @@ from tqdm.auto import tqdm
 from driverstyle.learn.model import ALGOS, TABLE_ALGOS, StyleBCModel, StyleBCNet, TrainConfig, beta_nll, style_errors
 from driverstyle.learn.observation import episode_codes, features_from_table
 from driverstyle.types import IDM_COLUMNS, DriverstyleError
+from driverstyle.table import validate_table
 
 __all__ = ["StyleBCTrainer", "TrainConfig", "TrainingData", "accel_rmse_per_driver", "assign_episodes", "train"]
 
@@ -259,6 +260,7 @@ def train(table: pd.DataFrame, *, algo: str = "stylebc", n_styles: int | None = 
     the episodes, each taking the one of Eq. 6; of ``config.restarts`` runs, the one that explains
     the episodes best is kept. ``progress`` shows a bar with the epoch's loss.
     """
+    table = validate_table(table, "the table given to train()")  # the CLI's checks, for Python callers too
     config = config if config is not None else TrainConfig()
     if algo not in ALGOS:
         raise DriverstyleError(f"unknown algorithm {algo!r}; choose one of: {', '.join(ALGOS)}")
