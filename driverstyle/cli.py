@@ -53,6 +53,7 @@ def _in(valid: Range):
             raise argparse.ArgumentTypeError(str(exc)) from None
 
     parse.__name__ = valid.describe()
+    parse.valid = valid  # for the tests that check every flag's range
     return parse
 
 

@@ -1,9 +1,13 @@
 """The command line: outputs, JSON shape, and one-line errors with exit status 2."""
 
+import argparse
 import json
+import re
 import subprocess
 import sys
+from pathlib import Path
 
+import numpy as np
 import pytest
 
 from driverstyle.cli import main
@@ -107,3 +111,159 @@ def test_console_script_exit_status_and_help():
     assert done.returncode == 2 and "no such file" in done.stderr
     done = subprocess.run(["driverstyle", "generate", "--help"], capture_output=True, text=True)
     assert done.returncode == 0 and "--drivers-per-style" in done.stdout
+
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+def _subcommands():
+    from driverstyle.cli import build_parser
+
+    parser = build_parser()
+    (sub,) = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    return sub.choices
+
+
+def _readme_synopses() -> dict[str, str]:
+    """Per command, the text of its synopsis lines in the README's code blocks (from a line
+    ``driverstyle CMD`` to the next ``driverstyle`` line or the block's end)."""
+    synopses: dict[str, str] = {}
+    blocks, block, language = [], None, None
+    for line in README.read_text().splitlines():
+        if line.startswith("```"):
+            if block is None:
+                block, language = [], line[3:].strip()
+            else:
+                if not language:
+                    blocks.append(block)
+                block = None
+        elif block is not None:
+            block.append(line)
+    for block in blocks:
+        command = None
+        for line in block:
+            first = re.match(r"driverstyle (\w+)", line)
+            if first:
+                command = first.group(1)
+            elif not line.startswith(" "):
+                command = None
+            if command:
+                synopses[command] = synopses.get(command, "") + " " + line.split("#")[0]
+    return synopses
+
+
+@pytest.mark.parametrize("command", sorted(_subcommands()))
+def test_every_flag_of_a_command_is_in_its_readme_synopsis(command):
+    synopsis = _readme_synopses().get(command)
+    assert synopsis, f"README.md has no synopsis block for `driverstyle {command}`"
+    missing = []
+    for action in _subcommands()[command]._actions:
+        if isinstance(action, argparse._HelpAction):
+            continue
+        flags = [s for s in action.option_strings if s.startswith("--")]
+        if flags and not any(re.search(re.escape(f) + r"(?![\w-])", synopsis) for f in flags):
+            missing.append(flags[0])
+        for choice in action.choices or ():
+            if not re.search(rf"(?<![\w-]){re.escape(str(choice))}(?![\w-])", synopsis):
+                missing.append(f"{flags[0] if flags else action.dest} {choice}")
+    assert not missing, f"`driverstyle {command}` takes {', '.join(missing)}, not in its README synopsis"
+
+
+@pytest.mark.parametrize("command", sorted(_subcommands()))
+def test_help_shows_each_default_once(command, monkeypatch):
+    monkeypatch.setenv("COLUMNS", "100")  # argparse wraps at the terminal's width
+    text = _subcommands()[command].format_help()
+    options = re.split(r"\n(?=  -)", text.split("options:", 1)[1])  # one entry per option
+    assert len(options) > 1
+    for option in options:
+        assert option.count("(default:") <= 1, option
+        assert "(default: None)" not in option and "(default: False)" not in option, option
+
+
+def _out_of_range(valid) -> str:
+    """A command-line value just outside ``valid``."""
+    if valid.low is not None:
+        return str(int(valid.low) - 1 if valid.integer else (valid.low if valid.low_open else valid.low - 0.5))
+    return str(int(valid.high) + 1 if valid.integer else valid.high + 0.5)
+
+
+def _ranged_flags():
+    """(command, flag, range) of every flag checked by a Range; and every int/float flag left unchecked."""
+    ranged, unchecked = [], []
+    for command, parser in sorted(_subcommands().items()):
+        for action in parser._actions:
+            flag = next((s for s in action.option_strings if s.startswith("--")), None)
+            if action.type in (int, float):
+                unchecked.append(f"{command} {flag}")
+            elif hasattr(action.type, "valid"):
+                ranged.append((command, flag, action.type.valid))
+    return ranged, unchecked
+
+
+def test_every_count_flag_of_every_command_is_range_checked():
+    ranged, unchecked = _ranged_flags()
+    assert not unchecked, f"flags parsed as bare int/float, with no range: {unchecked}"
+    names = {f"{c} {f}" for c, f, _ in ranged}
+    for expected in ("generate --drivers-per-style", "generate --episodes", "train --epochs", "train --styles", "drive --controlled",
+                     "drive --episodes", "crosscheck --episodes", "calibrate --workers", "batch --workers", "batch --timeout",
+                     "report --episodes", "demo --seed", "train --batch-size", "train --history"):
+        assert expected in names, expected
+
+
+@pytest.mark.parametrize("command, flag, valid", _ranged_flags()[0], ids=lambda v: v if isinstance(v, str) else "")
+def test_an_out_of_range_flag_is_refused_as_typed_with_its_range(capsys, command, flag, valid):
+    value = _out_of_range(valid)
+    with pytest.raises(SystemExit) as exit_:
+        main([command, f"{flag}={value}"])
+    assert exit_.value.code == 2
+    one_line_error(capsys.readouterr().err, f"driverstyle {command}: error: argument {flag}: must be {valid.describe()}, got '{value}'")
+
+
+@pytest.mark.parametrize(
+    "argv, words",
+    [
+        (["train", "t.parquet", "--out", "m.pt", "--algo", "gail", "--env-steps", "2000"], "argument --env-steps: must be a whole number ≥ 2001, got '2000'"),
+        (["generate", "--episodes", "two", "--out", "x.parquet"], "argument --episodes: must be a whole number ≥ 1, got 'two'"),
+        (["train", "t.parquet", "--out", "m.pt", "--shared-sizes", "64", "0"], "argument --shared-sizes: must be a whole number ≥ 1, got '0'"),
+        (["generate", "--duration", "nan", "--out", "x.parquet"], "argument --duration: must be a number > 0, got 'nan'"),
+        (["train", "t.parquet", "--out", "m.pt", "--k", "1.5"], "argument --k: must be a number in [0, 1], got '1.5'"),
+    ],
+)
+def test_flag_errors_name_the_flag_and_the_range(capsys, argv, words):
+    with pytest.raises(SystemExit) as exit_:
+        main(argv)
+    assert exit_.value.code == 2
+    one_line_error(capsys.readouterr().err, words)
+
+
+def test_infogail_needs_two_codes_and_says_so_by_the_flag(capsys, demos, tmp_path):
+    code, _, err = run(capsys, "train", str(demos), "--out", str(tmp_path / "m.pt"), "--algo", "infogail", "--styles", "1")
+    assert code == 2
+    one_line_error(err, "--styles must be a whole number ≥ 2", "got 1")
+    assert "n_codes" not in err
+
+
+@pytest.fixture(scope="module")
+def not_models(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("not_models")
+    (folder / "text.pt").write_text("driver_id,episode_id\nd1,e1\n")
+    (folder / "random.pt").write_bytes(np.random.default_rng(0).bytes(4096))
+    return folder
+
+
+@pytest.mark.parametrize("name", ["text.pt", "random.pt"])
+@pytest.mark.parametrize("command", ["drive", "evaluate", "identify", "crosscheck", "report"])
+def test_a_file_that_is_not_a_model_gives_one_short_line(capsys, demos, not_models, tmp_path, command, name):
+    model = str(not_models / name)
+    argv = {
+        "drive": ["drive", model, "--all", "--out", str(tmp_path / "r.parquet"), "--quiet"],
+        "evaluate": ["evaluate", model, str(demos)],
+        "identify": ["identify", model, str(demos)],
+        "crosscheck": ["crosscheck", model, "--out", str(tmp_path / "cc"), "--quiet"],
+        "report": ["report", "--demos", str(demos), "--model", model, "--no-bc", "--out", str(tmp_path / "rep")],
+    }[command]
+    code, _, err = run(capsys, *argv)
+    assert code == 2
+    one_line_error(err, f"driverstyle {command}: error: {model}: not a driverstyle model file")
+    assert len(err) < 200 and "weights" not in err.lower() and "torch.load" not in err, err
+    assert list(tmp_path.iterdir()) == []
