@@ -28,7 +28,7 @@ from tqdm.auto import tqdm
 from driverstyle.idm import sumo_idm_next_speed
 from driverstyle.replay import leader_replay, replay_metrics
 from driverstyle.segments import COLLISION_SPACING_ERROR, Segment, replay_segments
-from driverstyle.table import atomic_write
+from driverstyle.table import atomic_write, validate_table
 from driverstyle.types import DriverstyleError, IDMParams
 
 #: Search bounds: name → (low, high).
@@ -140,6 +140,7 @@ def calibrate(
     progress: bool = True,
 ) -> list[Profile]:
     """Fit IDM per driver of ``table`` (or one set for all with ``pooled``); check it in SUMO."""
+    table = validate_table(table, "the table given to calibrate()")  # the CLI's checks, for Python callers too
     segments = replay_segments(table)
     if not segments:
         raise DriverstyleError("the table has no episode that follows one leader for 5 s or more; calibration needs leaders")

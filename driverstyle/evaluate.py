@@ -19,6 +19,7 @@ from driverstyle.idm import sumo_idm_next_speed
 from driverstyle.metrics import episode_stats
 from driverstyle.replay import leader_replay, replay_metrics, replay_segments
 from driverstyle.types import IDM_COLUMNS, IDMParams, UnknownDriverError
+from driverstyle.table import validate_table
 
 
 def idm_accel_rmse(profiles: dict[str, IDMParams], table: pd.DataFrame) -> dict[str, float]:
@@ -39,6 +40,7 @@ def evaluate(model_path: str | Path, table: pd.DataFrame, *, progress: bool = Tr
     """One object per driver, as ``evaluate --json`` prints them (docs/ARCHITECTURE.md), plus
     ``population``: whether a style model drove the driver by its population policy (it does
     not know the driver; ``driverstyle profile`` fits it a vector)."""
+    table = validate_table(table, "the table given to evaluate()")  # the CLI's checks, for Python callers too
     model_path = Path(model_path)
     if model_path.suffix.lower() == ".json":
         profiles = load_profiles(model_path)
