@@ -56,21 +56,39 @@ def _ensure_sumo_home() -> None:
             pass
 
 
-def _speed_factor(desired_speed: float, speed_limit: float) -> float:
-    # SUMO's IDM desires speedFactor × the lane's limit, so v0 is set through the speed factor
-    # (speedDev 0: no random draw); maxSpeed stays the physical maximum.
-    return desired_speed / speed_limit
+#: SUMO's desired speed is min(maxSpeed, desiredMaxSpeed × speedFactor, lane limit × speedFactor)
+#: (MSLane::getVehicleMaxSpeed). With this speed factor and desiredMaxSpeed = v0 / factor it is v0
+#: on every lane whose limit is at least v0 / factor (0.45 m/s for v0 = 45 m/s): a driver's own
+#: desired speed, whatever the road's limit. (A speedFactor of v0 / limit instead would tie v0 to
+#: one road, and SUMO rounds a vType's speed factor to 4 decimals: v0 off by up to 2 mm/s.)
+LANE_FREE_SPEED_FACTOR = 100.0
 
 
-def _vtype_xml(type_id: str, v: VehicleSpec, speed_limit: float) -> str:
+def desired_speed_attributes(desired_speed: float) -> str:
+    """The vType attributes that give a SUMO vehicle the desired speed ``desired_speed`` (m/s) on
+    any lane: ``desiredMaxSpeed`` (exact, as Python prints the float), ``speedFactor`` and
+    ``speedDev="0"`` (no random draw). ``maxSpeed``, the vehicle's physical top speed, stays
+    SUMO's default (55.6 m/s for a passenger car): above it SUMO brakes at emergency deceleration."""
+    return f'desiredMaxSpeed="{float(desired_speed) / LANE_FREE_SPEED_FACTOR!r}" speedFactor="{LANE_FREE_SPEED_FACTOR:g}" speedDev="0"'
+
+
+DEPART_SPEED_ROUNDING = 1e-4  # m/s; routes files give departSpeed to 4 decimals
+
+
+def _depart_desired_speed(v: VehicleSpec) -> float:
+    # SUMO refuses a departSpeed above the desired speed; a vehicle that starts faster than its v0
+    # (the routes file rounding included) departs with a desired speed that admits it, and the
+    # adapter lowers it to v0 right after insertion.
     p = v.idm
-    # SUMO refuses a departSpeed above the desired speed; such a vehicle departs with a factor
-    # that admits it, and the adapter lowers it to v0 right after insertion.
-    factor = _speed_factor(max(p.desired_speed, v.speed), speed_limit)
+    return p.desired_speed if v.speed + DEPART_SPEED_ROUNDING <= p.desired_speed else v.speed + DEPART_SPEED_ROUNDING
+
+
+def _vtype_xml(type_id: str, v: VehicleSpec) -> str:
+    p = v.idm
     return (
         f'    <vType id={quoteattr(type_id)} carFollowModel="IDM" accel="{p.accel:.6g}" '
         f'decel="{p.decel:.6g}" tau="{p.tau:.6g}" minGap="{p.min_gap:.6g}" '
-        f'delta="{p.delta:.6g}" length="{v.length:.6g}" speedFactor="{factor:.8g}" speedDev="0" '
+        f'delta="{p.delta:.6g}" length="{v.length:.6g}" {desired_speed_attributes(_depart_desired_speed(v))} '
         f'emergencyDecel="9" laneChangeModel="LC2013" lcOvertakeRight="1" lcCooperative="0" lcSpeedGain="0" lcKeepRight="0"/>\n'
     )
 
@@ -80,7 +98,7 @@ def write_routes(spec: EpisodeSpec, scenario: Scenario, path: str | Path) -> Pat
     path = Path(path)
     lines = ['<?xml version="1.0" encoding="UTF-8"?>\n', f"<!-- episode seed {spec.seed} -->\n<routes>\n"]
     for v in spec.vehicles:
-        lines.append(_vtype_xml(f"t_{v.vehicle_id}", v, scenario.speed_limit))
+        lines.append(_vtype_xml(f"t_{v.vehicle_id}", v))
     lines.append(f'    <route id="main" edges={quoteattr(scenario.edge)}/>\n')
     for v in spec.vehicles:
         lines.append(
@@ -179,8 +197,10 @@ class SumoSim(Simulator):
             libsumo.vehicle.subscribe(vid, variables)
             keeps_lane = not v.lane_changes or vid in self._tracked
             libsumo.vehicle.setLaneChangeMode(vid, LANE_CHANGE_MODE_NONE if keeps_lane else LANE_CHANGE_MODE_TRACI_ONLY)
-            if v.speed > v.idm.desired_speed:
-                libsumo.vehicle.setSpeedFactor(vid, _speed_factor(v.idm.desired_speed, self.scenario.speed_limit))
+            depart_v0 = _depart_desired_speed(v)
+            if depart_v0 != v.idm.desired_speed:
+                # desiredMaxSpeed × factor = v0 (TraCI takes the factor unrounded).
+                libsumo.vehicle.setSpeedFactor(vid, LANE_FREE_SPEED_FACTOR * v.idm.desired_speed / depart_v0)
             if controlled and vid in self._tracked:
                 libsumo.vehicle.setSpeedMode(vid, SPEED_MODE_RAW)
         self.lane_changes = 0
