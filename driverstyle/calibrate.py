@@ -27,6 +27,7 @@ from tqdm.auto import tqdm
 
 from driverstyle.idm import sumo_idm_next_speed
 from driverstyle.replay import Segment, leader_replay, replay_metrics, replay_segments
+from driverstyle.sim.sumo import idm_vtype_attributes
 from driverstyle.table import atomic_write
 from driverstyle.types import DriverstyleError, IDMParams
 
@@ -187,16 +188,17 @@ def _sumo_id(text: str) -> str:
 def profiles_xml(profiles: list[Profile]) -> str:
     """SUMO additional file: one IDM vType per driver, one vTypeDistribution per style.
 
-    The desired speed v0 is the vType's ``maxSpeed`` (speedFactor 1, speedDev 0), SUMO's usual
-    way to give IDM its v0; load with ``sumo -a profiles.xml``.
+    Each vType carries exactly the attributes the calibration's SUMO replay gave the driver
+    (:func:`driverstyle.sim.sumo.idm_vtype_attributes`): the desired speed is v0 on any road,
+    whatever its limit (``desiredMaxSpeed`` = v0 / 100 with ``speedFactor`` 100, speedDev 0),
+    ``maxSpeed`` stays SUMO's default and ``emergencyDecel`` is 9 m/s². Load with
+    ``sumo -a profiles.xml``.
     """
     lines = ['<?xml version="1.0" encoding="UTF-8"?>\n',
              "<!-- driverstyle calibrate: IDM per driver, fitted by leader replay (SI units) -->\n", "<additional>\n"]
     for p in profiles:
         lines.append(
-            f'    <vType id={quoteattr("driver_" + _sumo_id(p.driver_id))} carFollowModel="IDM" '
-            f'accel="{p.accel:.4f}" decel="{p.decel:.4f}" tau="{p.tau:.4f}" minGap="{p.min_gap:.4f}" '
-            f'maxSpeed="{p.desired_speed:.4f}" delta="{p.delta:.4f}" speedFactor="1" speedDev="0"/>\n'
+            f'    <vType id={quoteattr("driver_" + _sumo_id(p.driver_id))} {idm_vtype_attributes(p.idm)}/>\n'
         )
     groups: dict[str, list[str]] = {}
     for p in profiles:

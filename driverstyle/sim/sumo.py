@@ -20,9 +20,9 @@ import numpy as np
 
 from driverstyle.scenario import EpisodeSpec, MobilParams, Scenario, VehicleSpec
 from driverstyle.sim.base import FollowerState, Simulator, TrafficState, gaps_to_leaders
-from driverstyle.idm import idm_accel
+from driverstyle.idm import EMERGENCY_DECEL, idm_accel
 from driverstyle.sim.mobil import mobil_decisions
-from driverstyle.types import DriverstyleError, SimulationError
+from driverstyle.types import DriverstyleError, IDMParams, SimulationError
 
 # Lane-change modes (TraCI bit sets). 0: no lane change at all, none by TraCI requests either
 # (the ego and the leader); 256: no change on SUMO's own initiative, TraCI requests honoured but
@@ -64,12 +64,20 @@ def _ensure_sumo_home() -> None:
 LANE_FREE_SPEED_FACTOR = 100.0
 
 
-def desired_speed_attributes(desired_speed: float) -> str:
-    """The vType attributes that give a SUMO vehicle the desired speed ``desired_speed`` (m/s) on
-    any lane: ``desiredMaxSpeed`` (exact, as Python prints the float), ``speedFactor`` and
-    ``speedDev="0"`` (no random draw). ``maxSpeed``, the vehicle's physical top speed, stays
-    SUMO's default (55.6 m/s for a passenger car): above it SUMO brakes at emergency deceleration."""
-    return f'desiredMaxSpeed="{float(desired_speed) / LANE_FREE_SPEED_FACTOR!r}" speedFactor="{LANE_FREE_SPEED_FACTOR:g}" speedDev="0"'
+def idm_vtype_attributes(p: IDMParams, desired_speed: float | None = None) -> str:
+    """The attributes of a SUMO vType driving SUMO's IDM with ``p``: a, b, T, s0, δ, and the
+    desired speed (``p.desired_speed`` unless given, m/s) on any lane: ``desiredMaxSpeed`` = v0 /
+    :data:`LANE_FREE_SPEED_FACTOR` (exact, as Python prints the float) with that ``speedFactor``
+    and ``speedDev="0"`` (no random draw). ``maxSpeed``, the vehicle's physical top speed, stays
+    SUMO's default (55.6 m/s for a passenger car; SUMO brakes at emergency deceleration above it),
+    and ``emergencyDecel`` is :data:`~driverstyle.idm.EMERGENCY_DECEL`. Calibration's replay and
+    ``profiles.xml`` both write these, so an exported driver drives as it was fitted."""
+    v0 = float(p.desired_speed if desired_speed is None else desired_speed)
+    return (
+        f'carFollowModel="IDM" accel="{p.accel:.6g}" decel="{p.decel:.6g}" tau="{p.tau:.6g}" '
+        f'minGap="{p.min_gap:.6g}" delta="{p.delta:.6g}" desiredMaxSpeed="{v0 / LANE_FREE_SPEED_FACTOR!r}" '
+        f'speedFactor="{LANE_FREE_SPEED_FACTOR:g}" speedDev="0" emergencyDecel="{EMERGENCY_DECEL:g}"'
+    )
 
 
 DEPART_SPEED_ROUNDING = 1e-4  # m/s; routes files give departSpeed to 4 decimals
@@ -84,12 +92,9 @@ def _depart_desired_speed(v: VehicleSpec) -> float:
 
 
 def _vtype_xml(type_id: str, v: VehicleSpec) -> str:
-    p = v.idm
     return (
-        f'    <vType id={quoteattr(type_id)} carFollowModel="IDM" accel="{p.accel:.6g}" '
-        f'decel="{p.decel:.6g}" tau="{p.tau:.6g}" minGap="{p.min_gap:.6g}" '
-        f'delta="{p.delta:.6g}" length="{v.length:.6g}" {desired_speed_attributes(_depart_desired_speed(v))} '
-        f'emergencyDecel="9" laneChangeModel="LC2013" lcOvertakeRight="1" lcCooperative="0" lcSpeedGain="0" lcKeepRight="0"/>\n'
+        f'    <vType id={quoteattr(type_id)} {idm_vtype_attributes(v.idm, _depart_desired_speed(v))} '
+        f'length="{v.length:.6g}" laneChangeModel="LC2013" lcOvertakeRight="1" lcCooperative="0" lcSpeedGain="0" lcKeepRight="0"/>\n'
     )
 
 
