@@ -69,20 +69,38 @@ def test_fine_tuning_reduces_the_replay_spacing_error_and_keeps_the_original(dem
 
 
 def test_replay_errors_cover_every_episode_and_driver(demos, model):
-    spacing, speed = replay_errors(model, demos.assign(gap=np.where(demos["episode_id"] == demos["episode_id"].iloc[0], np.nan, demos["gap"])))
+    table = demos.assign(gap=np.where(demos["episode_id"] == demos["episode_id"].iloc[0], np.nan, demos["gap"]))
+    spacing, speed = replay_errors(model, table)
     assert spacing.shape == (demos.groupby(["driver_id", "episode_id"]).ngroups, len(model.driver_ids))
     assert list(spacing.columns) == model.driver_ids and speed.shape == spacing.shape
     assert spacing.iloc[0].isna().all()  # no leader: nothing replayed
-    assert np.isfinite(spacing.iloc[1:].to_numpy()).all() and (spacing.iloc[1:].to_numpy() >= 0).all()
+    assert np.isfinite(spacing.iloc[1:].to_numpy()).all()
+    # Reference: each episode under its own driver's vector, the RMSE computed by hand in numpy
+    # from one rollout of its stretches (the rollout test above shows it is SUMO's replay).
+    segments = replay_segments(table)
+    batch = ReplayBatch.from_arrays([(s.speed, s.gap, s.leader_speed) for s in segments])
+    with torch.no_grad():
+        v, g = (x.numpy() for x in unroll(model, _own_vectors(model, segments), batch))
+    mask = batch.mask.numpy()
+    for key in spacing.index[1:]:
+        mine = [i for i, s in enumerate(segments) if (s.driver_id, s.episode_id) == key]
+        for sim, obs, result in ((g, batch.gap.numpy(), spacing), (v, batch.speed.numpy(), speed)):
+            se = np.concatenate([((sim[i] - obs[i]) ** 2)[mask[i]] for i in mine])
+            assert result.loc[key, key[0]] == pytest.approx(np.sqrt(se.mean()), rel=1e-5), key
 
 
 def test_identify_by_replay_keeps_the_output_format(demos, model):
     ranks = identify(model, demos, method="replay")
     assert len(ranks) == demos.groupby(["driver_id", "episode_id"]).ngroups
+    spacing, _ = replay_errors(model, demos)
     for r in ranks:
         assert set(r) == {"episode_id", "driver_id", "style", "score", "top"}
-        assert r["top"][0] == r["driver_id"] and len(r["top"]) == min(5, len(model.driver_ids))
-        assert np.isfinite(r["score"])
+        # The answer is the driver whose style vector replays the episode with the smallest
+        # spacing RMSE, its score that RMSE, the ranking that order.
+        (key,) = [k for k in spacing.index if k[1] == r["episode_id"]]
+        rmse = spacing.loc[key]
+        assert r["top"] == list(rmse.sort_values(kind="stable").index[:5]) and r["driver_id"] == r["top"][0]
+        assert r["score"] == pytest.approx(rmse.min(), rel=1e-9)
     with pytest.raises(DriverstyleError, match="unknown identification method"):
         identify(model, demos, method="psychic")
 

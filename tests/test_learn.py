@@ -28,7 +28,8 @@ STYLES = {  # IDM a (m/s²), b (m/s²), T (s), s0 (m), v0 (m/s)
 FAST = TrainConfig(epochs=30)
 
 
-def idm_table(*, drivers_per_style: int = 2, episodes: int = 5, steps: int = 200, seed: int = 0, free_road: float = 0.0) -> pd.DataFrame:
+def idm_table(*, drivers_per_style: int = 2, episodes: int = 5, steps: int = 200, seed: int = 0, free_road: float = 0.0,
+              styles: dict[str, dict[str, float]] = STYLES) -> pd.DataFrame:
     """Demonstrations of IDM followers behind a leader whose speed swings sinusoidally.
 
     Every driver jitters its style's parameters by 3 %; initial speed and gap are drawn alike
@@ -36,12 +37,12 @@ def idm_table(*, drivers_per_style: int = 2, episodes: int = 5, steps: int = 200
     """
     rng = np.random.default_rng(seed)
     meta = []
-    for style, proto in STYLES.items():
+    for style, proto in styles.items():
         for d in range(drivers_per_style):
             params = {k: v * (1 + 0.03 * rng.standard_normal()) for k, v in proto.items()}
             meta += [(f"{style}_{d}", f"{style}_{d}_ep{e}", style, params) for e in range(episodes)]
     n = len(meta)
-    p = {k: np.array([m[3][k] for m in meta]) for k in STYLES["aggressive"]}
+    p = {k: np.array([m[3][k] for m in meta]) for k in next(iter(styles.values()))}
     t = np.arange(steps) * DT
     base, amp = rng.uniform(18, 30, n), rng.uniform(2, 6, n)
     period, phase = rng.uniform(8, 20, n), rng.uniform(0, 2 * np.pi, n)
@@ -231,6 +232,27 @@ def test_stylebc_predicts_held_out_episodes_better_than_bc(split, stylebc, bc):
     style_rmse, bc_rmse = accel_rmse_per_driver(stylebc, held), accel_rmse_per_driver(bc, held)
     assert sorted(style_rmse) == sorted(held["driver_id"].unique())
     assert np.mean(list(style_rmse.values())) < 0.7 * np.mean(list(bc_rmse.values()))
+
+
+def test_identify_finds_the_true_driver_among_distinguishable_drivers():
+    """Six clearly different drivers (one per parameter set): identify names the driver of each
+    fresh episode (chance: 1 in 6), and ranks it first or second always."""
+    from driverstyle.identify import identify
+
+    drivers = {**STYLES,
+               "timid": dict(accel=0.8, decel=1.2, tau=2.8, min_gap=6.0, desired_speed=24.0),
+               "racer": dict(accel=3.5, decel=4.0, tau=0.5, min_gap=1.0, desired_speed=40.0),
+               "crawler": dict(accel=0.6, decel=2.5, tau=1.8, min_gap=2.0, desired_speed=16.0)}
+    table = idm_table(drivers_per_style=1, episodes=6, steps=150, seed=3, styles=drivers)
+    fresh = table["episode_id"].str[-1].astype(int) >= 4
+    model = train(table[~fresh], config=FAST, progress=False)
+    truth = table[fresh].groupby("episode_id")["driver_id"].first()
+    ranks = identify(model, table[fresh])
+    assert sorted(r["episode_id"] for r in ranks) == sorted(truth.index)
+    found = [r["driver_id"] == truth[r["episode_id"]] for r in ranks]
+    assert np.mean(found) >= 0.8, [(r["episode_id"], r["top"]) for r in ranks]
+    assert all(truth[r["episode_id"]] in r["top"][:2] for r in ranks)
+    assert all(len(r["top"]) == 5 and r["top"][0] == r["driver_id"] for r in ranks)  # five of six known drivers
 
 
 def test_unsupervised_styles_recover_the_true_grouping():

@@ -2,6 +2,7 @@
 
 import json
 
+import numpy as np
 import pandas as pd
 import pytest
 
@@ -45,9 +46,24 @@ def test_evaluate_json(trained, capsys):
     assert main(["evaluate", str(model), str(demos), "--json"]) == 0
     rows = json.loads(capsys.readouterr().out)
     assert [r["driver_id"] for r in rows] == ["aggressive_00", "conservative_00", "keep_speed_00"]
-    assert all(r["accel_rmse"] >= 0 and r["episodes"] == 2 for r in rows)
-    # Closed loop: each driver's demonstrations replayed in SUMO behind their recorded leaders.
-    assert all(r["spacing_rmse"] >= 0 and 0 <= r["spacing_nrmse"] and r["collisions"] >= 0 for r in rows)
+    assert all(r["episodes"] == 2 for r in rows)
+    # References computed here by hand: open loop, the model's mean action on each driver's own
+    # rows against the recorded accel; closed loop, each driver's demonstrations replayed in SUMO
+    # behind their recorded leaders, the RMSE over the replayed rows.
+    from driverstyle.learn.model import load
+    from driverstyle.replay import leader_replay
+
+    m, table = load(model), pd.read_parquet(demos)
+    replayed = leader_replay(table, model=m, progress=False)
+    for r in rows:
+        own = table[table["driver_id"] == r["driver_id"]]
+        err = m.act_rows(own, r["driver_id"]) - own["accel"].to_numpy()
+        assert r["accel_rmse"] == pytest.approx(np.sqrt(np.nanmean(err**2)), rel=1e-6)
+        rep = replayed[replayed["driver_id"] == r["driver_id"]]
+        se = (rep["gap"] - rep["obs_gap"]).to_numpy() ** 2
+        assert r["spacing_rmse"] == pytest.approx(np.sqrt(se.mean()), rel=1e-9)
+        assert r["spacing_nrmse"] == pytest.approx(np.sqrt(se.sum() / (rep["obs_gap"] ** 2).sum()), rel=1e-9)
+        assert r["collisions"] == rep.groupby("segment")["collision"].any().sum()
 
 
 def test_bad_inputs_exit_2_with_one_line(trained, capsys, tmp_path):
@@ -75,9 +91,18 @@ def test_identify_json(trained, capsys):
     assert main(["identify", str(model), str(demos), "--json"]) == 0
     rows = json.loads(capsys.readouterr().out)
     assert len(rows) == 6  # 3 drivers × 2 episodes
-    known = {"aggressive_00", "conservative_00", "keep_speed_00"}
+    # Each answer is the driver whose style vector gives the episode's recorded accelerations the
+    # lowest NLL, the ranking that order (a 3-epoch model need not find the true driver: that is
+    # tests/test_learn.py's identification test).
+    from driverstyle.learn.model import load
+
+    m = load(model)
+    errors = m.episode_errors(pd.read_parquet(demos))
     for r in rows:
-        assert r["driver_id"] in known and r["top"][0] == r["driver_id"] and set(r["top"]) == known
+        (key,) = [k for k in errors.index if k[1] == r["episode_id"]]
+        nll = {d: errors.loc[key, m.driver_rows[m.driver_index(d)]] for d in m.driver_ids}
+        assert r["top"] == sorted(nll, key=nll.get) and r["driver_id"] == r["top"][0]
+        assert r["score"] == pytest.approx(nll[r["driver_id"]], rel=1e-6)
         assert r["style"] == r["driver_id"].rsplit("_", 1)[0]
 
 
