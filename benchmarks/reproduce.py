@@ -27,6 +27,7 @@ import numpy as np
 import pandas as pd
 
 from driverstyle.drive import PolicyController, _with_controlled, drive, drive_experts
+from driverstyle.envs import CarFollowingEnv
 from driverstyle.generate import generate
 from driverstyle.learn.gail import AdversarialConfig, train_adversarial
 from driverstyle.learn.model import ADVERSARIAL_ALGOS, ALGOS, TABLE_ALGOS, TrainConfig
@@ -156,7 +157,9 @@ def main() -> None:
             models.setdefault(algo, model)
     for algo in algos:
         if algo in ADVERSARIAL_ALGOS:  # once: minutes each
-            result = train_adversarial(fit, algo=algo, config=config, adversarial=AdversarialConfig(env_steps=args.env_steps, seed=args.adversarial_seed), progress=False)
+            with CarFollowingEnv() as env:  # car_following, 20-s episodes
+                result = train_adversarial(fit, algo=algo, env=env, config=config,
+                                           adversarial=AdversarialConfig(env_steps=args.env_steps, seed=args.adversarial_seed), progress=False)
             models[algo], runs[algo], env_steps[algo] = result.model, [result.seconds], result.env_steps
     times = {algo: float(np.median(r)) for algo, r in runs.items()}
     drivers = models[algos[0]].driver_ids

@@ -86,16 +86,19 @@ def _cmd_train(args) -> int:
     if not adversarial_algo and (args.env_steps is not None or args.scenario is not None):
         raise DriverstyleError(f"--env-steps and --scenario set the simulator that gail and infogail learn in; {args.algo} learns from the table alone")
     if adversarial_algo:
+        from driverstyle.envs import CarFollowingEnv
         from driverstyle.learn.gail import AdversarialConfig, train_adversarial
 
-        adversarial = {"scenario": args.scenario or "car_following", "seed": args.seed}
+        adversarial = {"seed": args.seed}
         if args.env_steps is not None:
             adversarial["env_steps"] = args.env_steps
         if args.algo == "infogail":
             adversarial["n_codes"] = args.styles if args.styles is not None else _n_labelled_styles(table)
         elif args.styles is not None:
             raise DriverstyleError("--styles N goes with --algo stylebc (N style vectors) or infogail (N latent codes), not gail")
-        result = train_adversarial(table, algo=args.algo, config=config, adversarial=AdversarialConfig(**adversarial), progress=not args.quiet)
+        adversarial = AdversarialConfig(**adversarial)  # checked before SUMO starts
+        with CarFollowingEnv(scenario=args.scenario or "car_following") as env:
+            result = train_adversarial(table, algo=args.algo, env=env, config=config, adversarial=adversarial, progress=not args.quiet)
         model = result.model
         save(model, out)
         codes = f"{model.n_styles} latent codes, " if model.uses_styles else ""

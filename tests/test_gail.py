@@ -58,8 +58,8 @@ class _TwoModes(nn.Module):
 
 @pytest.mark.parametrize("ignore_code", [False, True])
 def test_infogail_posterior_recovers_the_code_of_a_two_mode_policy(demos, ignore_code):
-    adv = AdversarialConfig(n_codes=2, rollout_steps=400, duration=5.0, disc_epochs=5, disc_lr=3e-3, seed=3)
-    env = CarFollowingEnv(duration=adv.duration)
+    adv = AdversarialConfig(n_codes=2, rollout_steps=400, disc_epochs=5, disc_lr=3e-3, seed=3)
+    env = CarFollowingEnv(duration=5.0)
     try:
         bc = train(demos, algo="bc", config=TINY, progress=False)
         with torch.random.fork_rng():
@@ -82,8 +82,9 @@ def test_infogail_posterior_recovers_the_code_of_a_two_mode_policy(demos, ignore
 
 @pytest.mark.parametrize("algo", ["gail", "infogail"])
 def test_a_few_hundred_steps_end_to_end_give_a_model_that_drives(demos, tmp_path, algo):
-    adv = AdversarialConfig(env_steps=300, rollout_steps=150, duration=5.0, n_codes=2, critic_warmup=1, seed=0)
-    result = train_adversarial(demos, algo=algo, config=TINY, adversarial=adv, progress=False)
+    adv = AdversarialConfig(env_steps=300, rollout_steps=150, n_codes=2, critic_warmup=1, seed=0)
+    with CarFollowingEnv(duration=5.0) as env:
+        result = train_adversarial(demos, algo=algo, env=env, config=TINY, adversarial=adv, progress=False)
     # Whole episodes of 50 steps (fewer after a collision) until each rollout has its 150.
     assert 300 <= result.env_steps < 350 and len(result.log) == 2
     bc = train(demos, algo="bc", config=TINY, progress=False)
@@ -109,18 +110,38 @@ def test_a_few_hundred_steps_end_to_end_give_a_model_that_drives(demos, tmp_path
     assert rollouts.table["driver_id"].nunique() == 2 and np.isfinite(rollouts.table["accel"].dropna()).all()
 
 
+def test_the_trainer_learns_in_the_environment_the_caller_gives(demos):
+    # A wrapped environment of 3-s episodes: the trainer steps it through the wrapper (which
+    # counts), reads what it needs from env.unwrapped, and leaves it open for its owner.
+    from gymnasium.wrappers import RecordEpisodeStatistics
+
+    adv = AdversarialConfig(env_steps=200, rollout_steps=100, critic_warmup=0, seed=4)
+    with RecordEpisodeStatistics(CarFollowingEnv(duration=3.0)) as env:
+        result = train_adversarial(demos, algo="gail", env=env, config=TINY, adversarial=adv, progress=False)
+        lengths = list(env.length_queue)
+        assert env.episode_count == int(result.log["episodes"].sum()) >= 200 // 30
+        assert sum(lengths) == result.env_steps and max(lengths) <= 30  # 3 s of 0.1-s steps
+        obs, _ = env.reset(seed=0)  # still the caller's to use
+        assert np.isfinite(obs).all()
+
+
 def test_same_seed_same_gail_model(demos):
-    adv = AdversarialConfig(env_steps=200, rollout_steps=100, duration=5.0, critic_warmup=0, seed=4)
-    a, b = (train_adversarial(demos, algo="gail", config=TINY, adversarial=adv, progress=False) for _ in range(2))
+    adv = AdversarialConfig(env_steps=200, rollout_steps=100, critic_warmup=0, seed=4)
+    with CarFollowingEnv(duration=5.0) as env:
+        a, b = (train_adversarial(demos, algo="gail", env=env, config=TINY, adversarial=adv, progress=False) for _ in range(2))
     for x, y in zip(a.model.net.parameters(), b.model.net.parameters()):
         torch.testing.assert_close(x, y, rtol=0, atol=0)
 
 
 def test_bad_settings_raise_typed_errors(demos):
-    with pytest.raises(DriverstyleError, match="history 0"):
-        train_adversarial(demos, algo="gail", config=TrainConfig(history=2), progress=False)
-    with pytest.raises(DriverstyleError, match="choose one of: gail, infogail"):
-        train_adversarial(demos, algo="ppo", progress=False)
+    with CarFollowingEnv(duration=5.0) as env:
+        with pytest.raises(DriverstyleError, match="history 0"):
+            train_adversarial(demos, algo="gail", env=env, config=TrainConfig(history=2), progress=False)
+        with pytest.raises(DriverstyleError, match="choose one of: gail, infogail"):
+            train_adversarial(demos, algo="ppo", env=env, progress=False)
+        with pytest.raises(DriverstyleError, match="table steps 0.2 s but scenario car_following steps 0.1 s"):
+            coarse = demos[(demos["t"] * 10).round().astype(int) % 2 == 0]
+            train_adversarial(coarse, algo="gail", env=env, config=TINY, progress=False)
     with pytest.raises(DriverstyleError, match="env_steps=0"):
         AdversarialConfig(env_steps=0)
     with pytest.raises(DriverstyleError, match="train_adversarial"):

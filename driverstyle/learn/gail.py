@@ -1,7 +1,9 @@
-"""GAIL (Ho & Ermon 2016) and InfoGAIL (Li, Song & Ermon 2017), the paper's baselines, in SUMO.
+"""GAIL (Ho & Ermon 2016) and InfoGAIL (Li, Song & Ermon 2017), the paper's baselines.
 
-Both learn in :class:`~driverstyle.envs.CarFollowingEnv` (libsumo), with :mod:`~driverstyle.learn.ppo`
-as the policy optimiser, starting from a BC policy as InfoGAIL does:
+Both learn in an environment the caller builds and passes in (as ``imitation``'s algorithms take a
+``venv``): the CLI and the benchmarks give :class:`driverstyle.envs.CarFollowingEnv` (SUMO through
+libsumo). ``learn/`` never imports a simulator; :class:`DrivingEnv` is all it needs of one. The
+policy optimiser is :mod:`~driverstyle.learn.ppo`, starting from a BC policy as InfoGAIL does:
 
 1. BC on the demonstrations (:func:`driverstyle.learn.train.train`, ``algo="bc"``);
 2. each iteration, roll whole episodes out with the current policy (InfoGAIL: a latent code c
@@ -25,6 +27,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field, replace
+from typing import Any, Protocol
 
 import numpy as np
 import pandas as pd
@@ -33,13 +36,28 @@ from torch import nn
 from torch.nn import functional as F
 from tqdm.auto import tqdm
 
-from driverstyle.envs import CarFollowingEnv
 from driverstyle.learn.model import ADVERSARIAL_ALGOS, StyleBCModel, StyleBCNet, TrainConfig, mlp
 from driverstyle.learn.ppo import PPO, Critic, PPOConfig, Rollout, gaussian_log_prob
 from driverstyle.learn.train import TrainingData, _seeded, _time_step, train
-from driverstyle.scenario import DEFAULT_SCENARIO
 from driverstyle.types import DriverstyleError
 
+
+class DrivingEnv(Protocol):
+    """What the adversarial trainer needs of its environment: a gymnasium environment whose
+    observation is the policy's features of the current row (:mod:`driverstyle.learn.observation`,
+    speed first, m/s), whose action is a normalised acceleration, and whose episode ends with
+    ``terminated`` on a collision and ``truncated`` at its duration; ``scenario`` and
+    ``to_action`` are read from ``env.unwrapped`` (so a ``gymnasium.make`` wrapper is fine).
+    :class:`driverstyle.envs.CarFollowingEnv` is one."""
+
+    scenario: Any  # has ``name`` and ``step_length`` (s)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]: ...
+
+    def step(self, action) -> tuple[np.ndarray, float, bool, bool, dict]: ...
+
+    def to_action(self, accel: float) -> np.ndarray:
+        """The normalised action of an acceleration (m/s²)."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -47,9 +65,7 @@ class AdversarialConfig:
     """GAIL and InfoGAIL settings; the networks' sizes and the BC start come from a TrainConfig."""
 
     env_steps: int = 100_000  # simulator steps (0.1 s each) of rollouts in all; whole episodes, so up to one more
-    rollout_steps: int = 2_000  # steps per iteration (whole episodes: 10 of 20 s)
-    duration: float = 20.0  # s, length of a training episode
-    scenario: str = DEFAULT_SCENARIO
+    rollout_steps: int = 2_000  # steps per iteration (whole episodes: 10 of the environment's default 20 s)
     n_codes: int = 3  # InfoGAIL: |C|, values of the latent code
     info_weight: float = 2.0  # InfoGAIL: λ_I, weight of the mutual-information bonus
     # InfoGAIL: std of the initial weights from the one-hot code into the policy's first head layer
@@ -80,8 +96,8 @@ class AdversarialConfig:
         if not bad and self.env_steps <= self.critic_warmup * self.rollout_steps:
             bad.append(f"env_steps={self.env_steps} leaves no PPO update after the critic's warm-up of {self.critic_warmup} × {self.rollout_steps} steps; "
                        f"give more than {self.critic_warmup * self.rollout_steps}")
-        if not (self.duration > 0 and self.info_weight >= 0 and self.disc_lr > 0) or (self.code_init_std is not None and not self.code_init_std > 0):
-            bad.append(f"duration={self.duration!r} info_weight={self.info_weight!r} disc_lr={self.disc_lr!r} code_init_std={self.code_init_std!r}")
+        if not (self.info_weight >= 0 and self.disc_lr > 0) or (self.code_init_std is not None and not self.code_init_std > 0):
+            bad.append(f"info_weight={self.info_weight!r} disc_lr={self.disc_lr!r} code_init_std={self.code_init_std!r}")
         if bad:
             raise DriverstyleError(f"invalid GAIL/InfoGAIL configuration: {'; '.join(bad)}")
 
@@ -134,11 +150,16 @@ def train_adversarial(
     table: pd.DataFrame,
     *,
     algo: str,
+    env: DrivingEnv,
     config: TrainConfig | None = None,
     adversarial: AdversarialConfig | None = None,
     progress: bool = True,
 ) -> AdversarialResult:
-    """GAIL or InfoGAIL from a validated trajectory table whose time step is the scenario's."""
+    """GAIL or InfoGAIL from a validated trajectory table whose time step is the environment's.
+
+    ``env`` (a :class:`DrivingEnv`, e.g. ``driverstyle.envs.CarFollowingEnv(scenario=...)``) is
+    where the rollouts drive; its episodes (scenario, duration) are the caller's choice, and the
+    caller closes it. The first rollout resets it with ``adversarial.seed``."""
     if algo not in ADVERSARIAL_ALGOS:
         raise DriverstyleError(f"unknown adversarial algorithm {algo!r}; choose one of: {', '.join(ADVERSARIAL_ALGOS)}")
     config = config if config is not None else TrainConfig()
@@ -146,27 +167,26 @@ def train_adversarial(
     if config.history:
         raise DriverstyleError(f"{algo} learns from the environment's observation, the current row only: use history 0 (got {config.history})")
     started = time.perf_counter()
-    env = CarFollowingEnv(scenario=adv.scenario, duration=adv.duration)
-    try:
-        dt = _time_step(table)
-        if abs(dt - env.scenario.step_length) > 1e-9:
-            raise DriverstyleError(f"the table steps {dt} s but scenario {env.scenario.name} steps {env.scenario.step_length} s; {algo} learns in that scenario")
-        bc = train(table, algo="bc", config=config, progress=progress)
-        n_codes = adv.n_codes if algo == "infogail" else 0
-        with _seeded(adv.seed):
-            learner = _Learner(bc=bc, table=table, algo=algo, config=config, adv=adv, n_codes=n_codes, env=env)
-            log = learner.run(progress=progress)
-            model = learner.model(bc)
-    finally:
-        env.close()
+    scenario = env.unwrapped.scenario
+    dt = _time_step(table)
+    if abs(dt - scenario.step_length) > 1e-9:
+        raise DriverstyleError(f"the table steps {dt} s but scenario {scenario.name} steps {scenario.step_length} s; {algo} learns in that scenario")
+    bc = train(table, algo="bc", config=config, progress=progress)
+    n_codes = adv.n_codes if algo == "infogail" else 0
+    with _seeded(adv.seed):
+        learner = _Learner(bc=bc, table=table, algo=algo, config=config, adv=adv, n_codes=n_codes, env=env)
+        log = learner.run(progress=progress)
+        model = learner.model(bc)
     return AdversarialResult(model=model, env_steps=int(log["env_steps"].iloc[-1]), seconds=time.perf_counter() - started, log=log)
 
 
 class _Learner:
     """The GAIL/InfoGAIL loop of one run: nets, optimisers, the environment, and the expert rows."""
 
-    def __init__(self, *, bc: StyleBCModel, table: pd.DataFrame, algo: str, config: TrainConfig, adv: AdversarialConfig, n_codes: int, env: CarFollowingEnv):
+    def __init__(self, *, bc: StyleBCModel, table: pd.DataFrame, algo: str, config: TrainConfig, adv: AdversarialConfig, n_codes: int, env: DrivingEnv):
         self.algo, self.adv, self.n_codes, self.env = algo, adv, n_codes, env
+        self.to_action = env.unwrapped.to_action
+        self.dt = env.unwrapped.scenario.step_length  # s
         self.n_features = bc.n_features
         if n_codes:
             self.config = replace(config, style_dim=n_codes)
@@ -204,9 +224,8 @@ class _Learner:
     @torch.no_grad()
     def collect(self, min_steps: int, first_seed: int | None) -> tuple[Rollout, dict]:
         """Whole episodes of the current policy, at least ``min_steps`` steps."""
-        env, net = self.env, self.net
+        env, net, dt = self.env, self.net, self.dt
         steps: list[tuple] = []  # (inputs, u, log_prob, raw obs, executed accel m/s², code) per step
-        dt = env.scenario.step_length
         ends: list[bool] = []
         final_values: dict[int, torch.Tensor] = {}  # step index → V of the obs after it, where an episode was cut short by time
         collisions = episodes = 0
@@ -219,7 +238,7 @@ class _Learner:
                 mean, log_std = self.actor(x)
                 u = mean + log_std.exp() * torch.randn(mean.shape, generator=self.generator)
                 accel = float(u * net.act_std + net.act_mean)
-                next_obs, _, terminated, truncated, info = env.step(env.to_action(accel))
+                next_obs, _, terminated, truncated, info = env.step(self.to_action(accel))
                 # The table's accel is the executed one, (v' − v)/dt: not the command, which SUMO
                 # clips (and which a vehicle at rest cannot carry out by braking).
                 executed = (float(next_obs[0]) - float(obs[0])) / dt
