@@ -3,7 +3,21 @@
 For each driver: (a) leader replay, the same scripted leader in both simulators, the follower
 being the learned policy with that driver's embedding and, where the model knows them, the
 driver's true IDM parameters (the expert); (b) free ``car_following`` episodes in both
-simulators from the same seeded initial conditions. Writes ``DIR/crosscheck.json`` (DESIGN.md).
+simulators from the same seeded initial conditions.
+
+highway-env runs in two modes (``driverstyle/sim/highway.py``):
+
+- native (:class:`~driverstyle.sim.highway.NativeHighwaySim`), the cross-simulator figure:
+  highway-env's own ``IDMVehicle`` traffic (its IDM and MOBIL), its kinematics at its own
+  simulation frequency and its neighbour search; the learned driver acts through
+  ``ContinuousAction`` (longitudinal), the replayed leader is integrated by highway-env;
+- matched (:class:`~driverstyle.sim.highway.HighwaySim`), the control: SUMO's IDM, update order
+  and neighbour rule swapped into highway-env, so an expert agrees to ~1e-14 m by construction.
+
+Writes ``DIR/crosscheck.json``: one object per driver, the matched figures under the keys of
+docs/ARCHITECTURE.md (``sumo``, ``highway_env``, ``replay_gap_rmse``, ``expert_replay_gap_rmse``)
+and the native ones under ``native`` (``highway_env``, ``replay_gap_rmse``,
+``expert_replay_gap_rmse``, ``simulation_hz``, ``clipped_commands``, ``floored_commands``).
 """
 
 from __future__ import annotations
@@ -19,10 +33,13 @@ from driverstyle.drive import PolicyController, checked_scenario, choose_drivers
 from driverstyle.metrics import group_stats
 from driverstyle.scenario import DEFAULT_SCENARIO, load_scenario
 from driverstyle.sim.base import run_episode
-from driverstyle.sim.highway import HighwaySim
+from driverstyle.sim.highway import HighwaySim, NativeHighwaySim
 from driverstyle.sim.sumo import SumoSim
 from driverstyle.table import atomic_write
 from driverstyle.types import POLICY_VTYPE_IDM, DriverstyleError, IDMParams
+
+#: The simulators of a crosscheck, SUMO first: every highway-env figure is taken against it.
+SIMULATORS = (SumoSim, HighwaySim, NativeHighwaySim)
 
 REPLAY_DURATION = 60.0  # s
 
@@ -49,15 +66,19 @@ def scripted_leader(duration: float, dt: float, rng: np.random.Generator, *, sta
     return v
 
 
-def _replay_gap_rmse(scenario, spec, controller_factory) -> float:
-    """Follower gap RMSE (m) between SUMO and highway-env on the same leader replay."""
-    gaps = []
-    for sim_class in (SumoSim, HighwaySim):
+def _replay_gap_rmse(scenario, spec, controller_factory) -> dict[str, float]:
+    """Follower gap RMSE (m) between SUMO and each highway-env mode on the same leader replay,
+    keyed by the simulator's name; over the rows both followers drove (up to a collision)."""
+    gaps = {}
+    for sim_class in SIMULATORS:
         with sim_class(scenario) as sim:
-            controller = controller_factory()
-            gaps.append(run_episode(sim, spec, controller=controller)["gap"].to_numpy())
-    n = min(map(len, gaps))
-    return float(np.sqrt(np.mean((gaps[0][:n] - gaps[1][:n]) ** 2)))
+            gaps[sim.name] = run_episode(sim, spec, controller=controller_factory())["gap"].to_numpy()
+    sumo = gaps.pop(SumoSim.name)
+    rmse = {}
+    for name, gap in gaps.items():
+        n = min(len(sumo), len(gap))
+        rmse[name] = float(np.sqrt(np.mean((sumo[:n] - gap[:n]) ** 2)))
+    return rmse
 
 
 def crosscheck(
@@ -71,7 +92,8 @@ def crosscheck(
     seed: int = 2,
     progress: bool = True,
 ) -> tuple[list[dict], pd.DataFrame]:
-    """Per driver: both simulators' stats and the replay gap RMSEs; and all free-episode rows."""
+    """Per driver: the simulators' stats and the replay gap RMSEs (the module docstring's
+    shape); and all free-episode rows (``source`` sumo, highway-env, highway-env-native)."""
     sc, duration = checked_scenario(model, scenario, duration, episodes, 1)
     replay_sc = load_scenario("leader_replay")
     if abs(replay_sc.step_length - model.dt) > 1e-9:
@@ -82,14 +104,18 @@ def crosscheck(
     bar = tqdm(total=len(drivers), desc="crosscheck", unit="driver", disable=None if progress else True)
     for driver_id in drivers:
         index = np.array([model.driver_index(driver_id)])
-        rows_by_sim = {}
-        for sim_class in (SumoSim, HighwaySim):
+        rows_by_sim, native = {}, {"clipped_commands": 0, "floored_commands": 0}
+        for sim_class in SIMULATORS:
             with sim_class(sc) as sim:
                 parts = []
                 for _, k, ep_seed, _, spec in rollout_episodes(model, [driver_id], sc, episodes=episodes, duration=duration, seed=seed):
                     rows = run_episode(sim, spec, controller=PolicyController(model, index))
                     parts.append(rows.assign(driver_id=driver_id, episode_id=f"{driver_id}/ep{k:03d}/{sim.name}", source=sim.name,
                                              style=model.driver_styles.get(driver_id) or ""))
+                    if isinstance(sim, NativeHighwaySim):
+                        native["clipped_commands"] += sim.clipped_commands
+                        native["floored_commands"] += sim.floored_commands
+                        native["simulation_hz"] = sim.simulation_hz
                 rows_by_sim[sim.name] = pd.concat(parts, ignore_index=True).drop(columns="vehicle")
         frames += list(rows_by_sim.values())
 
@@ -99,50 +125,86 @@ def crosscheck(
         follower = IDMParams.from_columns(truth) if truth else POLICY_VTYPE_IDM
         spec = replay_sc.replay_episode(follower_idm=follower, speed=leader[0], gap=30.0, leader_speeds=leader, seed=seed)
         replay = _replay_gap_rmse(replay_sc, spec, lambda: PolicyController(model, index))
-        expert = _replay_gap_rmse(replay_sc, spec, lambda: None) if truth else None
+        expert = _replay_gap_rmse(replay_sc, spec, lambda: None) if truth else dict.fromkeys((HighwaySim.name, NativeHighwaySim.name))
         stats = {name: group_stats(rows, by="driver")[0] for name, rows in rows_by_sim.items()}
+        native_name, matched_name = NativeHighwaySim.name, HighwaySim.name
         results.append({
             "driver_id": driver_id,
             "style": model.driver_styles.get(driver_id),
-            "sumo": stats["sumo"],
-            "highway_env": stats["highway-env"],
-            "replay_gap_rmse": replay,
-            "expert_replay_gap_rmse": expert,
+            "sumo": stats[SumoSim.name],
+            "highway_env": stats[matched_name],
+            "replay_gap_rmse": replay[matched_name],
+            "expert_replay_gap_rmse": expert[matched_name],
+            "native": {
+                "highway_env": stats[native_name],
+                "replay_gap_rmse": replay[native_name],
+                "expert_replay_gap_rmse": expert[native_name],
+                **native,
+            },
         })
         bar.update()
     bar.close()
     return results, pd.concat(frames, ignore_index=True)
 
 
+def _view(result: dict, mode: str) -> dict:
+    """A driver's highway-env figures of one mode ("native" or "matched"), flat."""
+    return result["native"] if mode == "native" else result
+
+
 def style_order(results: list[dict], simulator: str, key: str) -> list[str]:
-    """Styles sorted by their drivers' mean ``key`` in ``simulator`` ("sumo" or "highway_env")."""
+    """Styles sorted by their drivers' mean ``key`` in ``simulator``: "sumo", "highway_env"
+    (matched) or "native"."""
     by_style: dict[str, list[float]] = {}
     for r in results:
-        if r["style"] and r[simulator][key] is not None:
-            by_style.setdefault(r["style"], []).append(r[simulator][key])
+        stats = r["native"]["highway_env"] if simulator == "native" else r[simulator]
+        if r["style"] and stats[key] is not None:
+            by_style.setdefault(r["style"], []).append(stats[key])
     return sorted(by_style, key=lambda s: float(np.mean(by_style[s])))
 
 
-def format_crosscheck(results: list[dict]) -> str:
+def _format_mode(results: list[dict], mode: str) -> list[str]:
     def rel(a, b):
         return "—" if a is None or b is None or a == 0 else f"{(b - a) / a:+.1%}"
 
+    def fmt(v):
+        return "—" if v is None else f"{v:.2f}"
+
+    def rmse(v):
+        return "—" if v is None else f"{v:.3g}"
+
     lines = [f"{'driver':<18} {'avg speed SUMO/hw':>19} {'Δ':>7} {'mean gap SUMO/hw':>18} {'Δ':>7} "
-             f"{'distance SUMO/hw':>18} {'Δ':>7} {'replay gap RMSE':>16} {'expert':>7} {'collisions':>10}"]
+             f"{'distance SUMO/hw':>18} {'Δ':>7} {'replay gap RMSE':>16} {'expert':>9} {'collisions':>10}"]
     for r in results:
-        s, h = r["sumo"], r["highway_env"]
-        expert = "—" if r["expert_replay_gap_rmse"] is None else f"{r['expert_replay_gap_rmse']:.3f}"
-        fmt = lambda v: "—" if v is None else f"{v:.2f}"  # noqa: E731
+        view = _view(r, mode)
+        s, h = r["sumo"], view["highway_env"]
         lines.append(
             f"{r['driver_id']:<18} {fmt(s['avg_speed']):>9}/{fmt(h['avg_speed']):<9} {rel(s['avg_speed'], h['avg_speed']):>7} "
             f"{fmt(s['mean_gap']):>8}/{fmt(h['mean_gap']):<9} {rel(s['mean_gap'], h['mean_gap']):>7} "
             f"{fmt(s['total_distance']):>8}/{fmt(h['total_distance']):<9} {rel(s['total_distance'], h['total_distance']):>7} "
-            f"{r['replay_gap_rmse']:>16.3f} {expert:>7} {s['collisions']:>4}/{h['collisions']:<5}"
+            f"{rmse(view['replay_gap_rmse']):>16} {rmse(view['expert_replay_gap_rmse']):>9} {s['collisions']:>4}/{h['collisions']:<5}"
         )
+    hw = "native" if mode == "native" else "highway_env"
     for key in ("avg_speed", "mean_gap"):
         lines.append(f"style order by {key}: SUMO {' < '.join(style_order(results, 'sumo', key))}; "
-                     f"highway-env {' < '.join(style_order(results, 'highway_env', key))}")
-    return "\n".join(lines)
+                     f"highway-env {' < '.join(style_order(results, hw, key))}")
+    return lines
+
+
+def format_crosscheck(results: list[dict]) -> str:
+    """Both modes' tables, the native one first: it is the cross-simulator figure."""
+    hz = next((r["native"].get("simulation_hz") for r in results), None)
+    clipped = sum(r["native"]["clipped_commands"] for r in results)
+    floored = sum(r["native"]["floored_commands"] for r in results)
+    return "\n".join([
+        f"SUMO vs highway-env, native (highway-env's own IDMVehicle traffic, kinematics at {hz} Hz and neighbour search; "
+        f"the learned driver through ContinuousAction): the cross-simulator figures",
+        *_format_mode(results, "native"),
+        f"native commands clipped to the action range: {clipped}, floored to stop rather than reverse: {floored}",
+        "",
+        "control: highway-env matched to SUMO (SUMO's IDM, update order and neighbour rule swapped in; agreement by construction)",
+        *_format_mode(results, "matched"),
+    ])
 
 
 def write_crosscheck(results: list[dict], rows: pd.DataFrame, out: str | Path) -> Path:

@@ -7,7 +7,7 @@ import pytest
 
 from driverstyle.scenario import EpisodeSpec, VehicleSpec, load_scenario
 from driverstyle.sim.base import run_episode
-from driverstyle.sim.highway import ACCEL_RANGE, HighwaySim
+from driverstyle.sim.highway import ACCEL_RANGE, HighwaySim, NativeHighwaySim
 from driverstyle.sim.sumo import SumoSim
 from driverstyle.types import DriverstyleError, IDMParams, SimulationError
 
@@ -159,3 +159,109 @@ def test_a_step_highway_env_cannot_run_is_refused(replay):
     spec = replay.replay_episode(follower_idm=EXPERT, speed=20.0, gap=30.0, leader_speeds=np.full(11, 20.0))
     with HighwaySim(replay) as sim, pytest.raises(SimulationError, match="0.3 s"):
         sim.reset(replace(spec, step_length=0.3, duration=3.0, leader_speeds=None))
+
+
+# --------------------------------------------------------------------------------------------
+# Native mode: highway-env as highway-env drives it
+# --------------------------------------------------------------------------------------------
+
+
+def test_native_mode_is_highway_envs_own_traffic_kinematics_and_neighbours(highway):
+    from highway_env.road.road import Road
+    from highway_env.vehicle.behavior import IDMVehicle
+    from highway_env.vehicle.kinematics import Vehicle
+
+    spec = highway.sample_episode(np.random.default_rng(3), ego_idm=EXPERT, seed=3)
+    commands = [1.3, -2.7, 0.0, 4.9]
+    with NativeHighwaySim(highway) as sim:
+        state = sim.reset(spec, controlled=True)
+        road = sim._env.road
+        ego, others = road.vehicles[0], road.vehicles[1:]
+        assert sim.simulation_hz == 20 and sim._env.config["simulation_frequency"] == 20
+        assert type(road).neighbour_vehicles is Road.neighbour_vehicles  # nothing swapped in
+        assert type(ego).step is Vehicle.step and not isinstance(ego, IDMVehicle)
+        for v, vs in zip(others, spec.vehicles[1:]):
+            assert isinstance(v, IDMVehicle) and type(v).act is IDMVehicle.act and type(v).acceleration is IDMVehicle.acceleration
+            # highway-env's class-level IDM, not the spec's (a 1.5, b 2.5, T 1.5, s0 2.5 m)
+            assert (v.COMFORT_ACC_MAX, v.COMFORT_ACC_MIN, v.DISTANCE_WANTED) == (3.0, -5.0, 10.0)
+            assert 3.5 <= v.DELTA <= 4.5 and v.target_speed == vs.idm.desired_speed
+        for a in commands:
+            nxt = sim.step(np.array([a]))
+            # highway-env's forward Euler over two 0.05-s sub-steps (move with the old speed, then
+            # speed += a·h): x += v·dt + a·dt²/4; SUMO's order would give v·dt + a·dt².
+            assert nxt.speed[0] == pytest.approx(state.speed[0] + a * DT, abs=1e-9)
+            assert nxt.position[0] - state.position[0] == pytest.approx(state.speed[0] * DT + a * DT**2 / 4, abs=1e-9)
+            front, _ = Road.neighbour_vehicles(road, ego)
+            assert nxt.gap[0] == pytest.approx(front.position[0] - ego.position[0] - (front.LENGTH + ego.LENGTH) / 2, abs=1e-9)
+            state = nxt
+        assert sim.clipped_commands == sim.floored_commands == 0
+        nxt = sim.step(np.array([ACCEL_RANGE[1] + 2.0]))  # ContinuousAction saturates at the range
+        assert nxt.speed[0] == pytest.approx(state.speed[0] + ACCEL_RANGE[1] * DT, abs=1e-9) and sim.clipped_commands == 1
+        while nxt.speed[0] > 0.5:
+            nxt = sim.step(np.array([-8.0]))
+        nxt = sim.step(np.array([-8.0]))  # a brake that would reverse (highway-env's MIN_SPEED is −40 m/s)
+        assert nxt.speed[0] == 0.0 and sim.floored_commands == 1
+
+
+def test_native_expert_replay_differs_from_sumo_visibly_and_the_matched_mode_does_not(replay):
+    profile = leader_profile()
+    spec = replay.replay_episode(follower_idm=EXPERT, speed=22.0, gap=30.0, leader_speeds=profile)
+    with SumoSim(replay) as sim:
+        sumo = run_episode(sim, spec)["gap"].to_numpy()
+    gaps = {}
+    for cls in (HighwaySim, NativeHighwaySim):
+        with cls(replay) as sim:
+            rows = run_episode(sim, spec, tracked=("ego", "leader"))
+        ego, leader = rows[rows["vehicle"] == "ego"], rows[rows["vehicle"] == "leader"]
+        assert len(ego) == 600 and not ego["collision"].any()
+        # The leader replays the record in both modes (native: highway-env integrates it).
+        np.testing.assert_allclose(leader["speed"], profile[:600], atol=1e-9)
+        gaps[cls.name] = ego["gap"].to_numpy()
+    rmse = {k: float(np.sqrt(np.mean((g - sumo) ** 2))) for k, g in gaps.items()}
+    print(f"expert replay, 60 s, follower gap RMSE vs SUMO: matched {rmse['highway-env']:.3g} m, native {rmse['highway-env-native']:.3g} m")
+    assert rmse["highway-env"] < 1e-9
+    assert 0.2 < rmse["highway-env-native"] < 3.0  # highway-env's IDM law and Euler at 20 Hz: close, not equal
+
+
+def test_native_free_episodes_are_sane(highway):
+    specs = [highway.sample_episode(np.random.default_rng(s), ego_idm=EXPERT, seed=s) for s in range(2)]
+    runs = {}
+    for cls in (SumoSim, NativeHighwaySim):
+        with cls(highway) as sim:
+            runs[cls.name] = [run_episode(sim, spec) for spec in specs]
+            assert sim.lane_changes > 0  # highway-env's own MOBIL changes lanes
+    for sumo, native in zip(runs["sumo"], runs["highway-env-native"]):
+        assert len(native) == 200 and not native["collision"].any()
+        assert np.isfinite(native[["position", "speed", "gap", "accel"]].to_numpy()).all()
+        assert (native["speed"] >= 0).all() and (np.diff(native["position"]) > 0).all()
+        assert native["speed"].mean() == pytest.approx(sumo["speed"].mean(), rel=0.1)
+        assert native["gap"].mean() == pytest.approx(sumo["gap"].mean(), rel=0.2)
+    # Same initial traffic, different laws: the episodes are not the same.
+    assert not np.allclose(runs["sumo"][0]["gap"], runs["highway-env-native"][0]["gap"], atol=0.1)
+
+
+def test_crosscheck_reports_native_figures_beside_the_matched_control(tmp_path):
+    import json
+
+    from driverstyle.crosscheck import crosscheck, format_crosscheck, write_crosscheck
+    from driverstyle.generate import generate
+    from driverstyle.learn.model import TrainConfig
+    from driverstyle.learn.train import train
+
+    demos = generate(styles=["aggressive"], drivers_per_style=1, episodes=2, duration=5.0, seed=0, progress=False).table
+    model = train(demos, config=TrainConfig(shared_sizes=(16,), policy_sizes=(16,), epochs=3, seed=0), progress=False)
+    results, rows = crosscheck(model, episodes=1, duration=3.0, progress=False)
+    (r,) = json.loads(write_crosscheck(results, rows, tmp_path).read_text())
+    native = r["native"]
+    assert set(rows["source"]) == {"sumo", "highway-env", "highway-env-native"}
+    # The control agrees by construction; the native mode is a second simulator's opinion.
+    assert r["replay_gap_rmse"] <= 1e-9
+    assert np.isfinite(native["replay_gap_rmse"]) and 0.05 < native["replay_gap_rmse"] < 5.0
+    assert native["expert_replay_gap_rmse"] > 100 * r["expert_replay_gap_rmse"]
+    for stats in (r["sumo"], r["highway_env"], native["highway_env"]):
+        assert stats["episodes"] == 1 and stats["collisions"] == 0
+        assert 15.0 < stats["avg_speed"] < 35.0 and 0.0 < stats["mean_gap"] < 200.0
+    assert native["highway_env"]["mean_gap"] != r["highway_env"]["mean_gap"]
+    assert native["simulation_hz"] == 20 and native["clipped_commands"] >= 0
+    printed = format_crosscheck(results)
+    assert printed.index("native") < printed.index("control") and f"{native['replay_gap_rmse']:.3g}" in printed

@@ -118,6 +118,7 @@ def _highway() -> SimpleNamespace:
     from highway_env.road.lane import AbstractLane
     from highway_env.road.road import Road, RoadNetwork
     from highway_env.vehicle.behavior import IDMVehicle
+    from highway_env.vehicle.kinematics import Vehicle
 
     class SpecRoad(Road):
         """highway-env's road of straight parallel lanes (lane k along y = k·W from x = 0), whose
@@ -326,7 +327,42 @@ def _highway() -> SimpleNamespace:
                 return super()._reset()  # the construction-time reset
             self.road, self.controlled_vehicles = self.scene(self)
 
-    return SimpleNamespace(Env=SpecEnv, Road=SpecRoad, Vehicle=SpecVehicle, RoadNetwork=RoadNetwork)
+    class NativeIDMVehicle(IDMVehicle):
+        """highway-env's ``IDMVehicle`` as it is (its IDM, MOBIL, timer, steering and kinematics)
+        with the spec's length, position and speed; ``target_speed`` is the spec's v0. With
+        ``own_idm`` (an expert the episode tracks) its IDM constants are the spec's instead."""
+
+        def __init__(self, road, spec: VehicleSpec, *, hw_lane: int, lane_changes: bool, own_idm: bool) -> None:
+            self.LENGTH = spec.length  # before RoadObject.__init__, which derives the diagonal from it
+            centre = (spec.position - spec.length / 2, hw_lane * LANE_WIDTH)
+            super().__init__(road, centre, heading=0.0, speed=spec.speed, target_speed=spec.idm.desired_speed,
+                             enable_lane_change=lane_changes)
+            self.lane_changes_started = 0
+            if own_idm:
+                # highway-env's IDM: a·(1 − (v/v0)^δ − (d*/d)²), d* = DISTANCE_WANTED + v·T + v·Δv/(2√(ab))
+                # with d centre to centre: DISTANCE_WANTED = s0 + own length (highway-env's 5 m + LENGTH).
+                idm = spec.idm
+                self.COMFORT_ACC_MAX, self.COMFORT_ACC_MIN = idm.accel, -idm.decel
+                self.TIME_WANTED, self.DELTA = idm.tau, idm.delta
+                self.DISTANCE_WANTED = idm.min_gap + spec.length
+
+        def change_lane_policy(self) -> None:
+            before = self.target_lane_index
+            super().change_lane_policy()
+            if self.target_lane_index not in (before, self.lane_index):
+                self.lane_changes_started += 1
+
+    class NativeVehicle(Vehicle):
+        """highway-env's kinematic ``Vehicle`` (ContinuousAction's vehicle class) with the spec's
+        length, position and speed; driven by the actions :class:`NativeHighwaySim` gives it."""
+
+        def __init__(self, road, spec: VehicleSpec, *, hw_lane: int) -> None:
+            self.LENGTH = spec.length
+            super().__init__(road, (spec.position - spec.length / 2, hw_lane * LANE_WIDTH), heading=0.0, speed=spec.speed)
+
+    return SimpleNamespace(Env=SpecEnv, Road=SpecRoad, Vehicle=SpecVehicle, RoadNetwork=RoadNetwork, NativeRoad=Road,
+                           NativeIDMVehicle=NativeIDMVehicle, NativeVehicle=NativeVehicle,
+                           default_hz=HighwayEnv.default_config()["simulation_frequency"])
 
 
 class HighwaySim(Simulator):
@@ -348,12 +384,13 @@ class HighwaySim(Simulator):
         self.dt = scenario.step_length
         self.accel_range = (lo, hi)
         self._hz = _frequency(self.dt)
+        self.simulation_hz = self._hz  # highway-env's simulation_frequency (Hz): one sub-step per step
         self.clipped_commands = 0  # commands outside accel_range in the current episode
         self._hw = _highway()
         self._env = self._hw.Env(config=self._config(1))
         self._closed = False
 
-    def _config(self, n_controlled: int) -> dict:
+    def _config(self, n_controlled: int, *, simulation_hz: int | None = None) -> dict:
         action = {"type": "ContinuousAction", "longitudinal": True, "lateral": False,
                   "acceleration_range": list(self.accel_range), "clip": True}
         if n_controlled > 1:
@@ -364,7 +401,7 @@ class HighwaySim(Simulator):
             "lanes_count": self.scenario.lanes,
             "vehicles_count": 0,
             "controlled_vehicles": n_controlled,
-            "simulation_frequency": self._hz,
+            "simulation_frequency": simulation_hz or self._hz,
             "policy_frequency": self._hz,
             "duration": 1e9,  # s; run_episode decides when to stop
             "show_trajectories": False,
@@ -390,7 +427,7 @@ class HighwaySim(Simulator):
         self._controlled = controlled
         self.clipped_commands = 0
         self._env.scene = functools.partial(self._build, spec)
-        self._env.reset(seed=int(spec.seed) % 2**31, options={"config": self._config(len(self._tracked))})
+        self._env.reset(seed=int(spec.seed) % 2**31, options={"config": self._config(len(self._tracked), simulation_hz=self.simulation_hz)})
         self._vehicles = self._env.controlled_vehicles
         self._start = np.array([v.position[0] for v in self._vehicles])
         return self._follower_state()
@@ -446,14 +483,17 @@ class HighwaySim(Simulator):
         if self._controlled:
             if accel is None or len(accel) != len(self._tracked):
                 raise SimulationError(f"step() needs one acceleration per tracked vehicle ({len(self._tracked)})")
-            lo, hi = self.accel_range
-            a = np.asarray(accel, dtype=float)
-            self.clipped_commands += int(np.count_nonzero((a < lo) | (a > hi)))
-            # m/s² → highway-env's [-1, 1]; ContinuousAction maps it back with utils.lmap.
-            scaled = -1.0 + 2.0 * (a - lo) / (hi - lo)
-            action = scaled[:1] if len(a) == 1 else tuple(scaled[i : i + 1] for i in range(len(a)))
+            action = self._action(np.asarray(accel, dtype=float))
         self._env.step(action)
         return self._follower_state()
+
+    def _action(self, a: np.ndarray):
+        """highway-env's ContinuousAction input for accelerations ``a`` (m/s²), counting clips."""
+        lo, hi = self.accel_range
+        self.clipped_commands += int(np.count_nonzero((a < lo) | (a > hi)))
+        # m/s² → highway-env's [-1, 1]; ContinuousAction maps it back with utils.lmap.
+        scaled = -1.0 + 2.0 * (a - lo) / (hi - lo)
+        return scaled[:1] if len(a) == 1 else tuple(scaled[i : i + 1] for i in range(len(a)))
 
     @property
     def lane_changes(self) -> int:
@@ -466,3 +506,112 @@ class HighwaySim(Simulator):
             return
         self._closed = True
         self._env.close()
+
+
+class NativeHighwaySim(HighwaySim):
+    """``car_following``-type scenarios in highway-env as highway-env drives them.
+
+    Nothing of SUMO's is swapped in (the control experiment is :class:`HighwaySim`):
+
+    - background traffic (and the free leader) is highway-env's own ``IDMVehicle``: its class-level
+      IDM (a 3, b 5 m/s², T 1.5 s, 10 m centre to centre, δ from ``randomize_behavior``, seeded by
+      the episode), its clip at ±6 m/s² and to the lane's speed limit, its MOBIL (politeness 0,
+      0.2 m/s², 2 m/s², its own timers) and its lane-change steering; only the desired speed
+      (``target_speed``) is the spec's v0. A tracked vehicle that nobody commands (an expert)
+      is an ``IDMVehicle`` with the spec's own a, b, T, s0 + length, δ and v0;
+    - kinematics: highway-env's ``Vehicle.step`` (the bicycle model: move with the old speed, then
+      speed += a·dt) at :attr:`simulation_hz`, the smallest multiple of the policy's 1/dt at or
+      above highway-v0's default simulation frequency (15 Hz; 20 Hz for 0.1-s steps);
+    - neighbours: ``Road.neighbour_vehicles`` (the table's gap is its ``lane_distance_to`` less
+      both half lengths); collisions: ``Road.step``'s rectangle test, its push-apart and crashed
+      vehicles braking to a stop; as in ``highway-fast-v0`` only the tracked vehicles check;
+    - the commanded ego is ContinuousAction's ``Vehicle`` (longitudinal only, range
+      ``accel_range``), held over the sub-steps. Its one deviation: a command is floored at
+      −speed/dt, so it stops rather than reverses (highway-env's ``MIN_SPEED`` is −40 m/s; the
+      table's speeds are ≥ 0); :attr:`floored_commands` counts the floors;
+    - leader replay: the leader is a ``Vehicle`` whose acceleration each step is
+      (recorded speed at t + dt − its speed) / dt, integrated by highway-env like any other.
+    """
+
+    name = "highway-env-native"
+
+    def __init__(self, scenario: Scenario, *, accel_range: tuple[float, float] = ACCEL_RANGE) -> None:
+        super().__init__(scenario, accel_range=accel_range)
+        self.simulation_hz = self._hz * max(1, math.ceil(self._hw.default_hz / self._hz))
+        self.floored_commands = 0
+
+    def reset(self, spec: EpisodeSpec, *, tracked: tuple[str, ...] = ("ego",), controlled: bool = False) -> FollowerState:
+        self._k = 0
+        self._replay = None
+        self.floored_commands = 0
+        return super().reset(spec, tracked=tracked, controlled=controlled)
+
+    def _build(self, spec: EpisodeSpec, env) -> tuple:
+        hw, n_lanes = self._hw, self.scenario.lanes
+        network = hw.RoadNetwork.straight_road_network(
+            n_lanes, length=self.scenario.edge_length, speed_limit=self.scenario.speed_limit, nodes_str=_NODES
+        )
+        road = hw.NativeRoad(network=network, np_random=env.np_random, record_history=False)
+        for v in spec.vehicles:
+            tracked, hw_lane = v.vehicle_id in self._tracked, n_lanes - 1 - v.lane
+            if tracked and self._controlled:
+                vehicle = hw.NativeVehicle(road, v, hw_lane=hw_lane)
+            elif v.vehicle_id == "leader" and spec.leader_speeds is not None:
+                vehicle = hw.NativeVehicle(road, v, hw_lane=hw_lane)
+                self._replay = (vehicle, spec.leader_speeds)
+            else:
+                vehicle = hw.NativeIDMVehicle(road, v, hw_lane=hw_lane, lane_changes=v.lane_changes and not tracked, own_idm=tracked)
+                if not tracked:
+                    vehicle.randomize_behavior()  # HighwayEnv._create_vehicles does this for its traffic
+            # highway-fast-v0's rule: only the tracked vehicles check collisions (the background's
+            # pair tests would cost a third of the run and nothing here reads them).
+            vehicle.check_collisions = tracked
+            road.vehicles.append(vehicle)
+        ids = [v.vehicle_id for v in spec.vehicles]
+        return road, [road.vehicles[ids.index(vid)] for vid in self._tracked]
+
+    def _follower_state(self) -> FollowerState:
+        road, n = self._env.road, len(self._vehicles)
+        gap, lead_speed = np.full(n, np.nan), np.full(n, np.nan)
+        for i, v in enumerate(self._vehicles):
+            front, _ = road.neighbour_vehicles(v)
+            if front is not None:
+                g = v.lane_distance_to(front) - (front.LENGTH + v.LENGTH) / 2
+                if g <= GAP_RANGE:
+                    gap[i], lead_speed[i] = g, front.speed
+        return FollowerState(
+            t=round(self._k * self.dt, 9),
+            vehicle_ids=self._tracked,
+            position=np.array([v.position[0] for v in self._vehicles]) - self._start,
+            lane=np.array([self.scenario.lanes - 1 - v.lane_index[2] for v in self._vehicles]),
+            speed=np.array([v.speed for v in self._vehicles]),
+            gap=gap,
+            leader_speed=lead_speed,
+            collided=np.array([v.crashed for v in self._vehicles], dtype=bool),
+        )
+
+    def step(self, accel: np.ndarray | None = None) -> FollowerState:
+        action = None
+        if self._controlled:
+            if accel is None or len(accel) != len(self._tracked):
+                raise SimulationError(f"step() needs one acceleration per tracked vehicle ({len(self._tracked)})")
+            a = np.asarray(accel, dtype=float)
+            floor = -np.array([v.speed for v in self._vehicles]) / self.dt
+            self.floored_commands += int(np.count_nonzero(a < floor))
+            action = self._action(np.maximum(a, floor))
+        if self._replay is not None:
+            leader, speeds = self._replay
+            target = speeds[min(self._k + 1, len(speeds) - 1)]
+            leader.action = {"steering": 0.0, "acceleration": (target - leader.speed) / self.dt}
+        self._env.step(action)
+        self._k += 1
+        for v in self._vehicles + ([self._replay[0]] if self._replay else []):
+            if -1e-9 < v.speed < 0.0:
+                v.speed = 0.0  # the rounding of a stop over sub-steps (a stop is an exact 0 in the table)
+        return self._follower_state()
+
+    @property
+    def lane_changes(self) -> int:
+        """Lane changes highway-env's MOBIL started in the current episode."""
+        road = getattr(self._env, "road", None)
+        return sum(getattr(v, "lane_changes_started", 0) for v in getattr(road, "vehicles", ()))
