@@ -1,10 +1,14 @@
-"""The highway-env adapter: a driverstyle :class:`~driverstyle.scenario.EpisodeSpec` in ``highway-v0``.
+"""The highway-env adapters: a driverstyle :class:`~driverstyle.scenario.EpisodeSpec` in ``highway-v0``.
 
-highway-env (``HighwayEnv``, the class behind ``gymnasium.make("highway-v0")``) runs the episode:
-its road, its vehicles, its loop (``env.step`` → ``road.act`` → ``road.step``), its MOBIL, its
-lateral steering controller and bicycle kinematics, and its rectangle collision check. The adapter
-builds the scene from the spec and, where highway-env's defaults differ from SUMO, swaps in SUMO's
-behaviour so that an expert driven in both simulators drives the same.
+Two modes. :class:`NativeHighwaySim` runs the episode as highway-env drives it (its
+``IDMVehicle`` traffic, its kinematics at its own simulation frequency, its neighbour search;
+see its docstring): the cross-simulator comparison. :class:`HighwaySim`, the matched mode and the
+control, is documented below: highway-env (``HighwayEnv``, the class behind
+``gymnasium.make("highway-v0")``) runs the episode: its road, its vehicles, its loop
+(``env.step`` → ``road.act`` → ``road.step``), its MOBIL, its lateral steering controller and
+bicycle kinematics, and its rectangle collision check. The adapter builds the scene from the spec
+and, where highway-env's defaults differ from SUMO, swaps in SUMO's behaviour so that an expert
+driven in both simulators drives the same.
 
 Set-up (every choice, with its reason)
 --------------------------------------
@@ -58,9 +62,9 @@ Where highway-env differs from SUMO, and what the adapter does about it
    ego and the leader never change lanes.
 
 Effect, on the 60-s expert leader replay of ``tests/test_highway.py`` (a 15–30 m/s sinusoid and a
-−6 m/s² brake to 2 m/s): highway-env's own ``IDMVehicle`` with the expert's parameters (as class
-attributes, s0 + length as its ``DISTANCE_WANTED``) ends 1.98 m RMSE (7.4 m at worst) from SUMO's
-follower gap; this adapter 3e-15 m.
+−6 m/s² brake to 2 m/s): :class:`NativeHighwaySim` (highway-env's own ``IDMVehicle`` with the
+expert's parameters, s0 + length as its ``DISTANCE_WANTED``, at 20 Hz) ends 1.86 m RMSE from
+SUMO's follower gap; this adapter 3e-15 m.
 
 What cannot be matched (README section)
 ---------------------------------------
@@ -366,7 +370,8 @@ def _highway() -> SimpleNamespace:
 
 
 class HighwaySim(Simulator):
-    """``car_following``-type scenarios in highway-env, expert dynamics matched to SUMO's.
+    """``car_following``-type scenarios in highway-env, expert dynamics matched to SUMO's (the
+    matched mode, a control: SUMO's IDM, update order and neighbour rule swapped in).
 
     >>> with HighwaySim(scenario) as sim:        # doctest: +SKIP
     ...     table = run_episode(sim, spec)
