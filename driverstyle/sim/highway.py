@@ -484,16 +484,21 @@ class HighwaySim(Simulator):
         )
 
     def step(self, accel: np.ndarray | None = None) -> FollowerState:
-        action = None
-        if self._controlled:
-            if accel is None or len(accel) != len(self._tracked):
-                raise SimulationError(f"step() needs one acceleration per tracked vehicle ({len(self._tracked)})")
-            action = self._action(np.asarray(accel, dtype=float))
-        self._env.step(action)
+        self._env.step(self._action(accel))
         return self._follower_state()
 
-    def _action(self, a: np.ndarray):
-        """highway-env's ContinuousAction input for accelerations ``a`` (m/s²), counting clips."""
+    def _command(self, a: np.ndarray) -> np.ndarray:
+        """The accelerations (m/s²) the tracked vehicles are given for commands ``a``."""
+        return a
+
+    def _action(self, accel: np.ndarray | None):
+        """highway-env's ContinuousAction input for the commands ``accel`` (m/s², one per tracked
+        vehicle), counting clips; None when the simulator's own models drive."""
+        if not self._controlled:
+            return None
+        if accel is None or len(accel) != len(self._tracked):
+            raise SimulationError(f"step() needs one acceleration per tracked vehicle ({len(self._tracked)})")
+        a = self._command(np.asarray(accel, dtype=float))
         lo, hi = self.accel_range
         self.clipped_commands += int(np.count_nonzero((a < lo) | (a > hi)))
         # m/s² → highway-env's [-1, 1]; ContinuousAction maps it back with utils.lmap.
@@ -595,15 +600,13 @@ class NativeHighwaySim(HighwaySim):
             collided=np.array([v.crashed for v in self._vehicles], dtype=bool),
         )
 
+    def _command(self, a: np.ndarray) -> np.ndarray:
+        floor = -np.array([v.speed for v in self._vehicles]) / self.dt  # m/s²: to a stop in one step
+        self.floored_commands += int(np.count_nonzero(a < floor))
+        return np.maximum(a, floor)
+
     def step(self, accel: np.ndarray | None = None) -> FollowerState:
-        action = None
-        if self._controlled:
-            if accel is None or len(accel) != len(self._tracked):
-                raise SimulationError(f"step() needs one acceleration per tracked vehicle ({len(self._tracked)})")
-            a = np.asarray(accel, dtype=float)
-            floor = -np.array([v.speed for v in self._vehicles]) / self.dt
-            self.floored_commands += int(np.count_nonzero(a < floor))
-            action = self._action(np.maximum(a, floor))
+        action = self._action(accel)
         if self._replay is not None:
             leader, speeds = self._replay
             target = speeds[min(self._k + 1, len(speeds) - 1)]
