@@ -395,7 +395,7 @@ class HighwaySim(Simulator):
         self._env = self._hw.Env(config=self._config(1))
         self._closed = False
 
-    def _config(self, n_controlled: int, *, simulation_hz: int | None = None) -> dict:
+    def _config(self, n_controlled: int) -> dict:
         action = {"type": "ContinuousAction", "longitudinal": True, "lateral": False,
                   "acceleration_range": list(self.accel_range), "clip": True}
         if n_controlled > 1:
@@ -406,7 +406,7 @@ class HighwaySim(Simulator):
             "lanes_count": self.scenario.lanes,
             "vehicles_count": 0,
             "controlled_vehicles": n_controlled,
-            "simulation_frequency": simulation_hz or self._hz,
+            "simulation_frequency": self.simulation_hz,
             "policy_frequency": self._hz,
             "duration": 1e9,  # s; run_episode decides when to stop
             "show_trajectories": False,
@@ -432,7 +432,7 @@ class HighwaySim(Simulator):
         self._controlled = controlled
         self.clipped_commands = 0
         self._env.scene = functools.partial(self._build, spec)
-        self._env.reset(seed=int(spec.seed) % 2**31, options={"config": self._config(len(self._tracked), simulation_hz=self.simulation_hz)})
+        self._env.reset(seed=int(spec.seed) % 2**31, options={"config": self._config(len(self._tracked))})
         self._vehicles = self._env.controlled_vehicles
         self._start = np.array([v.position[0] for v in self._vehicles])
         return self._follower_state()
