@@ -18,10 +18,9 @@ LEARN = Path(driverstyle.__file__).parent / "learn"
 #: that runs policies in a simulator, and the SUMO leader replay.
 FORBIDDEN = ("driverstyle.sim", "driverstyle.envs", "driverstyle.drive", "driverstyle.replay")
 
-#: (module, imported name) pairs tolerated for now, each with the reason.
-ALLOWED = {
-    ("driverstyle.learn.finetune", "driverstyle.replay"),  # finetune: fixed by the lead's branch
-}
+#: (module, imported name) pairs tolerated, each with the reason (none: finetune reads its
+#: stretches from the pure driverstyle.segments).
+ALLOWED: set[tuple[str, str]] = set()
 
 
 def module_name(path: Path) -> str:
