@@ -80,15 +80,16 @@ def idm_vtype_attributes(p: IDMParams, desired_speed: float | None = None) -> st
     )
 
 
-DEPART_SPEED_ROUNDING = 1e-4  # m/s; routes files give departSpeed to 4 decimals
+def _depart_speed(v: VehicleSpec) -> float:
+    """The departSpeed (m/s) the routes file gives SUMO: 4 decimals, as SUMO reads them back."""
+    return float(f"{v.speed:.4f}")
 
 
 def _depart_desired_speed(v: VehicleSpec) -> float:
     # SUMO refuses a departSpeed above the desired speed; a vehicle that starts faster than its v0
-    # (the routes file rounding included) departs with a desired speed that admits it, and the
+    # (after the routes file's rounding) departs with a desired speed that admits it, and the
     # adapter lowers it to v0 right after insertion.
-    p = v.idm
-    return p.desired_speed if v.speed + DEPART_SPEED_ROUNDING <= p.desired_speed else v.speed + DEPART_SPEED_ROUNDING
+    return max(v.idm.desired_speed, _depart_speed(v))
 
 
 def _vtype_xml(type_id: str, v: VehicleSpec) -> str:
@@ -109,7 +110,7 @@ def write_routes(spec: EpisodeSpec, scenario: Scenario, path: str | Path) -> Pat
         lines.append(
             f"    <vehicle id={quoteattr(v.vehicle_id)} type={quoteattr('t_' + v.vehicle_id)} "
             f'route="main" depart="0" departLane="{v.lane}" departPos="{v.position:.4f}" '
-            f'departSpeed="{v.speed:.4f}" insertionChecks="none"/>\n'
+            f'departSpeed="{_depart_speed(v):.4f}" insertionChecks="none"/>\n'
         )
     lines.append("</routes>\n")
     path.write_text("".join(lines))
