@@ -92,13 +92,15 @@ def validate_table(frame: pd.DataFrame, source: str = "table") -> pd.DataFrame:
 def table_sha256(frame: pd.DataFrame) -> str:
     """sha256 (hex) of a trajectory table's content, the same whichever file or order it came in.
 
-    The table is validated first (canonical dtypes, rows grouped by episode in time order); then
-    every column, by name in sorted order, is hashed as its name and its values: numbers as
-    float64 (so a CSV's integers hash as the Parquet's floats), booleans as bytes, anything else
-    as text. A model file stores it (``table_sha256``) so a later stage can tell whether it was
-    given the table the model learned from.
+    Rows are taken episode by episode in time order (``episode_id``, then ``t``); every column, by
+    name in sorted order, is hashed as its name and its values: numbers as float64 (so a CSV's
+    integers hash as the Parquet's floats), booleans as bytes, anything else as text (missing
+    values as one marker). The table is not validated here (callers do), so any table has a hash.
+    A model file stores it (``table_sha256``) so a later stage can tell whether it was given the
+    table the model learned from.
     """
-    frame = validate_table(frame)
+    order = np.lexsort((pd.to_numeric(frame["t"], errors="coerce").to_numpy(dtype=float), frame["episode_id"].astype(str).to_numpy()))
+    frame = frame.iloc[order]
     digest = hashlib.sha256()
     for name in sorted(frame.columns, key=str):
         column = frame[name]
@@ -109,7 +111,7 @@ def table_sha256(frame: pd.DataFrame) -> str:
             values = column.to_numpy(dtype=np.float64)
             digest.update(b"f" + np.where(np.isnan(values), np.nan, values).tobytes())  # one NaN bit pattern
         else:
-            digest.update(b"s" + "\x1f".join(column.astype(str)).encode())
+            digest.update(b"s" + "\x1f".join(column.astype(str).where(column.notna(), "\x00NA")).encode())
     return digest.hexdigest()
 
 
