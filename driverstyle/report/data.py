@@ -360,7 +360,8 @@ def _replay_sections(model, bc, table: pd.DataFrame, out: Path) -> tuple[list[di
     note = (f"The demonstrations ({', '.join(sources) or 'no source column'}) were not recorded in driverstyle's SUMO scenario, so "
             "their drivers are reproduced by leader replay, not by free driving: for every stretch of an episode behind one "
             "leader (5 s or more), the leader replays its recorded speeds in SUMO and the follower, from the recorded speed "
-            "and gap, is driven by the learned policy with the driver's own style. The reference is the recorded follower. "
+            "and gap, is driven by the learned policy (with the driver's own style vector where the model has them). "
+            "The reference is the recorded follower. "
             "The stretches are the training demonstrations themselves, driven in closed loop (the model learned one-step "
             "accelerations from them). Relative errors are (simulated − observed) / observed.")
     summary_rows, driver_rows = [], []
