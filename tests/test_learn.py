@@ -257,7 +257,7 @@ def test_identify_finds_the_true_driver_among_distinguishable_drivers():
 
 def test_unsupervised_styles_recover_the_true_grouping():
     table = idm_table(episodes=5, steps=200, seed=0)
-    model = train(table.assign(style=None), n_styles=3, progress=False)  # no labels to lean on
+    model = train(table.drop(columns="style"), n_styles=3, progress=False)  # no labels to lean on
     assert model.n_styles == 3 and len(model.episode_rows) == 30
     truth = {key: key[0].rsplit("_", 1)[0] for key in model.episode_rows}
     agreement = max(
