@@ -40,9 +40,12 @@ def validate_table(frame: pd.DataFrame, source: str = "table") -> pd.DataFrame:
         if col not in frame.columns:
             continue
         if kind == "str":
-            if frame[col].isna().any():
-                raise TableError(f"{source}: column {col!r} is empty at row {int(np.flatnonzero(frame[col].isna().to_numpy())[0])}")
-            frame[col] = frame[col].astype(str)
+            empty = frame[col].isna()
+            if col in REQUIRED_COLUMNS and empty.any():
+                raise TableError(f"{source}: column {col!r} is empty at row {int(np.flatnonzero(empty.to_numpy())[0])}")
+            # An optional label (style, source) may be unknown on some rows: NaN stays NaN (a CSV
+            # reads an empty cell so), the known values become str.
+            frame[col] = frame[col].astype(str).where(~empty, None)
         elif kind == "bool":
             frame[col] = frame[col].fillna(False).astype(bool)
         else:

@@ -134,3 +134,14 @@ def test_outputs_get_the_mode_the_umask_gives(tmp_path, umask, mode):
     for name in ("t.parquet", "note.txt", "plain.txt"):
         assert stat.S_IMODE((tmp_path / name).stat().st_mode) == mode, name
     assert sorted(p.name for p in tmp_path.iterdir()) == ["note.txt", "plain.txt", "t.parquet"]  # no temporary left
+
+
+def test_an_unknown_optional_label_is_allowed_and_a_missing_id_is_not(tmp_path):
+    # The API's callers pass style=None for "no labels"; a CSV reads an empty label as NaN.
+    t = table().assign(style=[None, "a", "a", None, "a"])
+    back = validate_table(t, "x")
+    assert back["style"].isna().sum() == 2 and set(back["style"].dropna()) == {"a"}
+    t.assign(style="").to_csv(tmp_path / "t.csv", index=False)
+    assert read_table(tmp_path / "t.csv")["style"].isna().all()
+    with pytest.raises(TableError, match="column 'driver_id' is empty at row 1"):
+        validate_table(table().assign(driver_id=["d1", None, "d1", "d1", "d1"]), "x")
