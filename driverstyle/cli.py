@@ -107,7 +107,7 @@ def _cmd_train(args) -> int:
 
     from driverstyle.types import DriverstyleError
 
-    from driverstyle.learn.model import ADVERSARIAL_ALGOS, TrainConfig, save
+    from driverstyle.learn.model import ADVERSARIAL_ALGOS, STYLED_ALGOS, TrainConfig, save
     from driverstyle.learn.train import train
     from driverstyle.table import read_table
 
@@ -122,6 +122,8 @@ def _cmd_train(args) -> int:
     overrides["warmup_epochs"] = max(0, min(TrainConfig().warmup_epochs, args.epochs - 1))
     config = replace(TrainConfig(), **overrides)
     adversarial_algo = args.algo in ADVERSARIAL_ALGOS
+    if args.styles is not None and args.algo not in STYLED_ALGOS:
+        raise DriverstyleError(f"--styles N goes with --algo stylebc (N style vectors) or infogail (N latent codes), not {args.algo}")
     if args.finetune_replay and args.algo != "stylebc":
         raise DriverstyleError(f"--finetune-replay fine-tunes a Style BC policy; it does not go with --algo {args.algo}")
     if not adversarial_algo and (args.env_steps is not None or args.scenario is not None):
@@ -136,8 +138,6 @@ def _cmd_train(args) -> int:
             if args.styles is not None and args.styles < 2:
                 raise DriverstyleError(f"--styles must be a whole number ≥ 2 with --algo infogail (its latent codes), got {args.styles}")
             adversarial["n_codes"] = args.styles if args.styles is not None else _n_labelled_styles(table)
-        elif args.styles is not None:
-            raise DriverstyleError("--styles N goes with --algo stylebc (N style vectors) or infogail (N latent codes), not gail")
         result = train_adversarial(table, algo=args.algo, config=config, adversarial=AdversarialConfig(**adversarial), progress=not args.quiet)
         model = result.model
         save(model, out)

@@ -236,11 +236,15 @@ def test_flag_errors_name_the_flag_and_the_range(capsys, argv, words):
     one_line_error(capsys.readouterr().err, words)
 
 
-def test_infogail_needs_two_codes_and_says_so_by_the_flag(capsys, demos, tmp_path):
-    code, _, err = run(capsys, "train", str(demos), "--out", str(tmp_path / "m.pt"), "--algo", "infogail", "--styles", "1")
+@pytest.mark.parametrize(
+    "algo, styles, words",
+    [("infogail", "1", ["--styles must be a whole number ≥ 2", "got 1"]), ("bc", "2", ["--styles N goes with --algo stylebc", "not bc"])],
+)
+def test_train_styles_errors_name_the_flag_not_the_library_argument(capsys, demos, tmp_path, algo, styles, words):
+    code, _, err = run(capsys, "train", str(demos), "--out", str(tmp_path / "m.pt"), "--algo", algo, "--styles", styles)
     assert code == 2
-    one_line_error(err, "--styles must be a whole number ≥ 2", "got 1")
-    assert "n_codes" not in err
+    one_line_error(err, *words)
+    assert "n_codes" not in err and "n_styles" not in err
 
 
 @pytest.fixture(scope="module")
