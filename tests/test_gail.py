@@ -139,11 +139,14 @@ def test_cli_trains_infogail_and_rejects_an_unknown_algo(demos, tmp_path, capsys
     assert exit_info.value.code == 2 and len(err.strip().splitlines()) == 1
     assert "'stylebc', 'bc', 'gail', 'infogail'" in err and not out.exists()
     for wrong, message in ((["--algo", "bc", "--env-steps", "5000"], "learns from the table alone"),
-                           (["--algo", "gail", "--finetune-replay"], "does not go with --algo gail"),
-                           (["--algo", "gail", "--env-steps", "1500"], "leaves no PPO update")):
+                           (["--algo", "gail", "--finetune-replay"], "does not go with --algo gail")):
         assert main(["train", str(table), *wrong, "--out", str(out), "--quiet"]) == 2
         err = capsys.readouterr().err
         assert message in err and len(err.strip().splitlines()) == 1 and not out.exists()
+    with pytest.raises(SystemExit) as exit_info:  # a budget that leaves no PPO update: refused as the flag is read
+        main(["train", str(table), "--algo", "gail", "--env-steps", "1500", "--out", str(out), "--quiet"])
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and "argument --env-steps: must be a whole number ≥ 2001, got '1500'" in err and not out.exists()
     args = ["train", str(table), "--algo", "infogail", "--env-steps", "2200", "--epochs", "2", "--shared-sizes", "16",
             "--policy-sizes", "16", "--out", str(out), "--quiet"]
     assert main(args) == 0
