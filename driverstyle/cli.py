@@ -1,7 +1,8 @@
 """The ``driverstyle`` command line: a thin layer over the Python API.
 
 Every command exits 0 on success and 2 on bad input, with one line on stderr naming the file,
-field or value; outputs are written atomically.
+field or value (a flag as the user typed it, with its valid range); ``batch`` exits 1 when some of
+its runs failed. Outputs are written atomically.
 """
 
 from __future__ import annotations
