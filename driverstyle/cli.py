@@ -1,7 +1,8 @@
 """The ``driverstyle`` command line: a thin layer over the Python API.
 
 Every command exits 0 on success and 2 on bad input, with one line on stderr naming the file,
-field or value; outputs are written atomically.
+field or value (a flag as the user typed it, with its valid range); ``batch`` exits 1 when some of
+its runs failed. Outputs are written atomically.
 """
 
 from __future__ import annotations
@@ -107,7 +108,7 @@ def _cmd_train(args) -> int:
 
     from driverstyle.types import DriverstyleError
 
-    from driverstyle.learn.model import ADVERSARIAL_ALGOS, TrainConfig, save
+    from driverstyle.learn.model import ADVERSARIAL_ALGOS, STYLED_ALGOS, TrainConfig, save
     from driverstyle.learn.train import train
     from driverstyle.table import read_table
 
@@ -122,6 +123,8 @@ def _cmd_train(args) -> int:
     overrides["warmup_epochs"] = max(0, min(TrainConfig().warmup_epochs, args.epochs - 1))
     config = replace(TrainConfig(), **overrides)
     adversarial_algo = args.algo in ADVERSARIAL_ALGOS
+    if args.styles is not None and args.algo not in STYLED_ALGOS:
+        raise DriverstyleError(f"--styles N goes with --algo stylebc (N style vectors) or infogail (N latent codes), not {args.algo}")
     if args.finetune_replay and adversarial_algo:
         raise DriverstyleError(f"--finetune-replay fine-tunes a Style BC or BC policy; it does not go with --algo {args.algo}")
     if not adversarial_algo and (args.env_steps is not None or args.scenario is not None):
@@ -137,8 +140,6 @@ def _cmd_train(args) -> int:
             if args.styles is not None and args.styles < 2:
                 raise DriverstyleError(f"--styles must be a whole number ≥ 2 with --algo infogail (its latent codes), got {args.styles}")
             adversarial["n_codes"] = args.styles if args.styles is not None else _n_labelled_styles(table)
-        elif args.styles is not None:
-            raise DriverstyleError("--styles N goes with --algo stylebc (N style vectors) or infogail (N latent codes), not gail")
         if args.history is not None:
             config = replace(config, history=args.history)
         adversarial = AdversarialConfig(**adversarial)  # checked before SUMO starts

@@ -164,11 +164,10 @@ def test_cli_trains_infogail_and_rejects_an_unknown_algo(demos, tmp_path, capsys
         assert main(["train", str(table), *wrong, "--out", str(out), "--quiet"]) == 2
         err = capsys.readouterr().err
         assert message in err and len(err.strip().splitlines()) == 1 and not out.exists()
-    # A budget that leaves no PPO update is refused at parse time, naming the flag and its range.
-    with pytest.raises(SystemExit) as exit_info:
+    with pytest.raises(SystemExit) as exit_info:  # a budget that leaves no PPO update: refused as the flag is read
         main(["train", str(table), "--algo", "gail", "--env-steps", "1500", "--out", str(out), "--quiet"])
     err = capsys.readouterr().err
-    assert exit_info.value.code == 2 and "--env-steps" in err and "≥ 2001" in err and not out.exists()
+    assert exit_info.value.code == 2 and "argument --env-steps: must be a whole number ≥ 2001, got '1500'" in err and not out.exists()
     args = ["train", str(table), "--algo", "infogail", "--env-steps", "2200", "--epochs", "2", "--shared-sizes", "16",
             "--policy-sizes", "16", "--out", str(out), "--quiet"]
     assert main(args) == 0
