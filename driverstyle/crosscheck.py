@@ -29,7 +29,7 @@ import numpy as np
 import pandas as pd
 from tqdm.auto import tqdm
 
-from driverstyle.drive import PolicyController, checked_scenario, choose_drivers, rollout_episodes
+from driverstyle.drive import PolicyController, seed_index, checked_scenario, choose_drivers, rollout_episodes
 from driverstyle.metrics import group_stats
 from driverstyle.scenario import DEFAULT_SCENARIO, load_scenario
 from driverstyle.sim.base import run_episode
@@ -68,7 +68,8 @@ def scripted_leader(duration: float, dt: float, rng: np.random.Generator, *, sta
 
 def _replay_gap_rmse(scenario, spec, controller_factory) -> dict[str, float]:
     """Follower gap RMSE (m) between SUMO and each highway-env mode on the same leader replay,
-    keyed by the simulator's name; over the rows both followers drove (up to a collision)."""
+    keyed by the simulator's name; over the rows both followers drove (up to a collision) with
+    the leader in view."""
     gaps = {}
     for sim_class in SIMULATORS:
         with sim_class(scenario) as sim:
@@ -77,7 +78,9 @@ def _replay_gap_rmse(scenario, spec, controller_factory) -> dict[str, float]:
     rmse = {}
     for name, gap in gaps.items():
         n = min(len(sumo), len(gap))
-        rmse[name] = float(np.sqrt(np.mean((sumo[:n] - gap[:n]) ** 2)))
+        # Rows where both followers see the leader (a gap beyond GAP_RANGE reads NaN in either).
+        both = np.isfinite(sumo[:n]) & np.isfinite(gap[:n])
+        rmse[name] = float(np.sqrt(np.mean((sumo[:n][both] - gap[:n][both]) ** 2))) if both.any() else float("nan")
     return rmse
 
 
@@ -119,7 +122,7 @@ def crosscheck(
                 rows_by_sim[sim.name] = pd.concat(parts, ignore_index=True).drop(columns="vehicle")
         frames += list(rows_by_sim.values())
 
-        rng = np.random.default_rng([seed, index[0], 0x5245504C])
+        rng = np.random.default_rng([seed, seed_index(model, driver_id), 0x5245504C])
         leader = scripted_leader(REPLAY_DURATION, replay_sc.step_length, rng)
         truth = model.idm_params.get(driver_id)
         follower = IDMParams.from_columns(truth) if truth else POLICY_VTYPE_IDM

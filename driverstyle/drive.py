@@ -114,7 +114,7 @@ def _label(rows: pd.DataFrame, who: dict[str, str], model, k: int, scenario: str
     return rows
 
 
-def _seed_index(model, driver_id: str) -> int:
+def seed_index(model, driver_id: str) -> int:
     """The driver's place in the model, or for a driver it does not know a number drawn from its
     id (stable across runs and models), to derive its episodes' seeds from."""
     index = int(model.lookup([driver_id])[0])
@@ -135,7 +135,7 @@ def rollout_episodes(model, drivers: list[str], sc, *, episodes: int, duration: 
     """(driver id, episode number, seed, ego IDM, spec) of every rollout; the seeds depend on the
     driver's place in the model, so a driver meets the same traffic whoever else is driven."""
     for driver_id in drivers:
-        d_index = _seed_index(model, driver_id)
+        d_index = seed_index(model, driver_id)
         truth = model.idm_params.get(driver_id)
         idm = IDMParams.from_columns(truth) if truth else POLICY_VTYPE_IDM
         for k in range(episodes):

@@ -106,7 +106,6 @@ def test_identify_json(trained, capsys):
         assert r["style"] == r["driver_id"].rsplit("_", 1)[0]
 
 
-@pytest.mark.xfail(reason="crosscheck's replay gap RMSE is NaN after the merge of idm-exports and crosscheck-native (issue 12): to be fixed next session", strict=False)
 def test_crosscheck_writes_both_simulators_figures(trained, capsys):
     folder, _, model = trained
     out = folder / "cc"
@@ -120,8 +119,10 @@ def test_crosscheck_writes_both_simulators_figures(trained, capsys):
     assert row["replay_gap_rmse"] < 0.5 and row["expert_replay_gap_rmse"] < 0.5
     assert abs(row["sumo"]["avg_speed"] / row["highway_env"]["avg_speed"] - 1) < 0.03
     capsys.readouterr()
-    assert main(["crosscheck", str(model), "--driver", "nobody", "--out", str(folder / "cc2")]) == 2
-    assert "'nobody'" in capsys.readouterr().err
+    # A driver the model does not know is crosschecked as its population policy drives (no expert).
+    assert main(["crosscheck", str(model), "--driver", "nobody", "--episodes", "1", "--duration", "3", "--out", str(folder / "cc2"), "--quiet"]) == 0
+    (row,) = json.loads((folder / "cc2" / "crosscheck.json").read_text())
+    assert row["driver_id"] == "nobody" and row["expert_replay_gap_rmse"] is None and row["replay_gap_rmse"] < 0.5
 
 
 def test_same_seed_same_model_bitwise_and_same_rollouts(trained, tmp_path):
