@@ -1,4 +1,4 @@
-"""Calibration speed: IDM per driver for every driver of the shared NGSIM I-80 file.
+"""Calibration speed: IDM per driver for every driver of the NGSIM I-80 file in data/.
 
 Prints the wall time per driver fit, the simulated steps per fit (candidates the optimiser
 evaluated × steps replayed), and the speed-up with 2 workers over 1 on the same drivers, both
@@ -18,7 +18,7 @@ import numpy as np
 from driverstyle.calibrate import calibrate
 from driverstyle.importers import import_ngsim
 
-DEFAULT_NGSIM = Path(__file__).resolve().parents[2] / "shared/data/ngsim_i80_0400_0415_pairs.parquet"
+DEFAULT_NGSIM = Path(__file__).resolve().parents[1] / "data/ngsim_i80_0400_0415_pairs.parquet"
 
 
 def main() -> None:

@@ -29,6 +29,7 @@ import numpy as np
 import pandas as pd
 
 from driverstyle.calibrate import calibrate
+from driverstyle.identify import identify
 from driverstyle.importers import import_ngsim
 from driverstyle.learn.profile import profile
 from driverstyle.learn.recipe import learn
@@ -80,9 +81,14 @@ def protocol_t(table: pd.DataFrame, title: str, timings: dict) -> pd.DataFrame:
         model = learn(fit, algo=algo, progress=False)
         timings[f"{title}: train {name}"] = time.perf_counter() - t0
         rows.append(row(name, replayed(test, model=model)))
+    truth = test.groupby("episode_id")["driver_id"].first()
+    ranks = identify(model, test)
+    top1 = np.mean([r["driver_id"] == truth[r["episode_id"]] for r in ranks])
+    top5 = np.mean([truth[r["episode_id"]] in r["top"] for r in ranks])
     frame = show(f"{title}: leader replay of the last 30 % of every pair (SUMO)", rows)
     ratio(frame, "Style BC", "IDM per driver", 0.75 if title == "T" else 1.0)
     ratio(frame, "Style BC", "BC", 0.9 if title == "T" else 1.0)
+    print(f"  identification of the test episodes (Style BC, Eq. 6 by NLL): top-1 {top1:.0%}, top-5 {top5:.0%}", flush=True)
     return frame
 
 

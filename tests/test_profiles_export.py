@@ -61,7 +61,8 @@ def test_a_profile_reaches_its_v0_above_and_below_the_networks_limit(tmp_path):
 def replay_in_sumo_binary(net: str, xml, seg, p: Profile, tmp_path) -> pd.DataFrame:
     """One recorded stretch replayed in the ``sumo`` binary with the driver's vType from
     profiles.xml: the leader replays its recorded speeds (TraCI, speed mode 0, as driverstyle's
-    own replay does), the follower is SUMO's IDM. Rows as :func:`driverstyle.replay.leader_replay`."""
+    own replay does), the follower is SUMO's IDM. Rows as :func:`driverstyle.replay.leader_replay`
+    returns them (every row after the given first)."""
     import traci
 
     lead = seg.leader_speed
@@ -84,23 +85,23 @@ def replay_in_sumo_binary(net: str, xml, seg, p: Profile, tmp_path) -> pd.DataFr
         traci.vehicle.setSpeedFactor("ego", traci.vehicletype.getSpeedFactor(f"driver_{p.driver_id}"))
         rows = []
         for k in range(len(lead) - 1):
-            gap = traci.vehicle.getLanePosition("leader") - LEADER_LENGTH - traci.vehicle.getLanePosition("ego")
             traci.vehicle.setSpeed("leader", float(lead[k + 1]))
-            speed = traci.vehicle.getSpeed("ego")
             traci.simulationStep()
+            # The state after each step is a scored row (driverstyle.segments: rows 1 … n−1).
+            gap = traci.vehicle.getLanePosition("leader") - LEADER_LENGTH - traci.vehicle.getLanePosition("ego")
             collided = "ego" in traci.simulation.getCollidingVehiclesIDList()
-            rows.append((k * DT, max(gap, 0.0), speed, collided))
+            rows.append(((k + 1) * DT, gap, traci.vehicle.getSpeed("ego"), collided))
             if collided:
                 break
     finally:
         traci.close()
     t, gap, speed, collision = (np.array(c) for c in zip(*rows))
-    n = len(t)
+    n = len(seg.gap) - 1
+    assert len(t) == n, "a collision in this check's stretch: the rule's penalty rows are not built here"
     return pd.DataFrame({"driver_id": seg.driver_id, "segment": seg.key, "t": t + seg.t0, "gap": gap, "speed": speed,
-                         "obs_gap": seg.gap[:n], "obs_speed": seg.speed[:n], "collision": collision})
+                         "obs_gap": seg.gap[1:], "obs_speed": seg.speed[1:], "collision": collision})
 
 
-@pytest.mark.slow
 def test_profiles_xml_replays_its_calibration_stretch_in_plain_sumo_to_the_reported_rmse(tmp_path):
     demos = generate(drivers_per_style=1, episodes=1, duration=12.0, seed=21, progress=False).table
     profiles = calibrate(demos, workers=1, maxiter=3, popsize=4, progress=False)

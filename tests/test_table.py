@@ -98,7 +98,7 @@ def _entry_points():
 
     return {
         "train": lambda t: train(t, progress=False),
-        "train_adversarial": lambda t: train_adversarial(t, algo="gail", progress=False),
+        "train_adversarial": lambda t: train_adversarial(t, algo="gail", env=None, progress=False),
         "finetune_replay": lambda t: finetune_replay(None, t),
         "calibrate": lambda t: calibrate(t, progress=False),
         "evaluate": lambda t: evaluate("model.pt", t, progress=False),
