@@ -266,7 +266,7 @@ def train(table: pd.DataFrame, *, algo: str = "stylebc", n_styles: int | None = 
     if algo not in ALGOS:
         raise DriverstyleError(f"unknown algorithm {algo!r}; choose one of: {', '.join(ALGOS)}")
     if algo not in TABLE_ALGOS:
-        raise DriverstyleError(f"{algo} learns in the simulator: use driverstyle.learn.gail.train_adversarial(table, algo={algo!r})")
+        raise DriverstyleError(f"{algo} learns in the simulator: use driverstyle.learn.gail.train_adversarial(table, algo={algo!r}, env=driverstyle.envs.CarFollowingEnv())")
     if n_styles is not None and (algo != "stylebc" or isinstance(n_styles, bool) or not isinstance(n_styles, int) or n_styles < 1):
         raise DriverstyleError(f"n_styles={n_styles!r}: give a positive number of styles, and only with algo 'stylebc'")
     if n_styles is not None and config.warmup_epochs >= config.epochs:

@@ -478,19 +478,28 @@ def _calibration_section(profile_rows: list[dict], model, table: pd.DataFrame, o
 
 
 def _crosscheck_section(results: list[dict]) -> dict:
-    rows = []
-    for r in results:
-        s, h = r["sumo"], r["highway_env"]
-        rows.append([r["driver_id"], r.get("style"), s.get("avg_speed"), h.get("avg_speed"), s.get("mean_gap"), h.get("mean_gap"),
-                     s.get("total_distance"), h.get("total_distance"), r.get("replay_gap_rmse"), r.get("expert_replay_gap_rmse"),
-                     s.get("collisions"), h.get("collisions")])
     columns = ["driver", "style", "avg speed SUMO (m/s)", "avg speed highway-env (m/s)", "mean gap SUMO (m)", "mean gap highway-env (m)",
                "distance SUMO (m)", "distance highway-env (m)", "replay gap RMSE (m)", "expert replay gap RMSE (m)",
                "collisions SUMO", "collisions highway-env"]
-    return {"id": "crosscheck", "title": "Cross-simulator consistency", "blocks": [
-        _text("The same learned drivers in SUMO and highway-env on the same episodes; replay: gap RMSE between the two simulators' followers of one scripted leader."),
-        _table("crosscheck.json", columns, rows),
-    ]}
+
+    def rows(native: bool) -> list[list]:
+        out = []
+        for r in results:
+            m = (r.get("native") or {}) if native else r
+            s, h = r["sumo"], m.get("highway_env") or {}
+            out.append([r["driver_id"], r.get("style"), s.get("avg_speed"), h.get("avg_speed"), s.get("mean_gap"), h.get("mean_gap"),
+                        s.get("total_distance"), h.get("total_distance"), m.get("replay_gap_rmse"), m.get("expert_replay_gap_rmse"),
+                        s.get("collisions"), h.get("collisions")])
+        return out
+
+    blocks = [_text("The same learned drivers in SUMO and highway-env on the same episodes; replay: gap RMSE between the two simulators' "
+                    "followers of one scripted leader.")]
+    if any(r.get("native") for r in results):
+        blocks += [_text("highway-env's native mode (its own IDM/MOBIL traffic, kinematics and neighbour search; the cross-simulator figure):"),
+                   _table("crosscheck.json, native", columns, rows(True))]
+    blocks += [_text("Matched mode (the control: SUMO's IDM and update order inside highway-env, agreement by construction):"),
+               _table("crosscheck.json", columns, rows(False))]
+    return {"id": "crosscheck", "title": "Cross-simulator consistency", "blocks": blocks}
 
 
 def _versions() -> list[list]:
