@@ -54,6 +54,9 @@ class FinetuneConfig:
     stride: float = 5.0  # s between the starts of two windows of one stretch
     min_window: float = 5.0  # s; shorter remainders of a stretch are not windows
     lr: float = 1e-3  # Adam learning rate of ω_style (and θ_style with train_shared)
+    # Adam learning rate of ω_target, the population policy: one policy for every driver climbs
+    # at 1e-3 on some seeds of the validation split (3e-4: stable across 3 seeds, as good at best).
+    target_lr: float = 3e-4
     style_lr: float = 1e-2  # Adam learning rate of the style vectors C
     train_shared: bool = False  # also fine-tune θ_style (otherwise only ω_style and C move)
     # Also fine-tune the style vectors C. Off by default: the closed-loop error then corrects the
@@ -77,8 +80,8 @@ class FinetuneConfig:
             bad.append(f"steps={self.steps!r}")
         if not (self.window > 0 and self.stride > 0 and 0 < self.min_window <= self.window):
             bad.append(f"window={self.window!r} stride={self.stride!r} min_window={self.min_window!r}")
-        if not (self.lr > 0 and self.style_lr > 0 and self.clip > 0):
-            bad.append(f"lr={self.lr!r} style_lr={self.style_lr!r} clip={self.clip!r}")
+        if not (self.lr > 0 and self.style_lr > 0 and self.target_lr > 0 and self.clip > 0):
+            bad.append(f"lr={self.lr!r} style_lr={self.style_lr!r} target_lr={self.target_lr!r} clip={self.clip!r}")
         if min(self.speed_weight, self.nll_weight, self.style_l2) < 0 or not (isinstance(self.nll_batch, int) and self.nll_batch > 0):
             bad.append(f"speed_weight={self.speed_weight!r} nll_weight={self.nll_weight!r} nll_batch={self.nll_batch!r} style_l2={self.style_l2!r}")
         if bad:
@@ -221,8 +224,17 @@ class _Anchor:
 
 def optimise(groups: list[dict], loss_fn: Callable[[], torch.Tensor], *, steps: int, clip: float, seed: int, progress: str | None = None, on_step: Callable[[int], None] | None = None) -> None:
     """Adam over parameter ``groups`` (each with its base ``lr``, cosine-decayed over ``steps``) on
-    ``loss_fn()``, on one thread, seeded; the gradient norm clipped to ``clip``."""
+    ``loss_fn()``, on one thread, seeded; the gradient norm clipped to ``clip``. The parameters end
+    at the iterate of lowest loss (the start included): a closed-loop objective through hundreds of
+    steps can climb, and an optimisation then never leaves the model worse on its own data."""
     params = [p for g in groups for p in g["params"]]
+    best_loss, best = math.inf, None
+
+    def remember(loss: float) -> None:
+        nonlocal best_loss, best
+        if loss < best_loss:
+            best_loss, best = loss, [p.detach().clone() for p in params]
+
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
@@ -234,6 +246,7 @@ def optimise(groups: list[dict], loss_fn: Callable[[], torch.Tensor], *, steps: 
                 for group, base in zip(opt.param_groups, groups):
                     group["lr"] = base["lr"] * scale
                 loss = loss_fn()
+                remember(loss.item())  # the loss of the parameters before this step's update
                 opt.zero_grad()
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(params, clip)
@@ -242,6 +255,10 @@ def optimise(groups: list[dict], loss_fn: Callable[[], torch.Tensor], *, steps: 
                     on_step(step)
                 if progress and (step % 10 == 0 or step == steps - 1):
                     print(f"{progress} step {step}: loss {loss.item():.4f}", flush=True)
+            with torch.no_grad():
+                remember(loss_fn().item())
+                for p, value in zip(params, best):
+                    p.copy_(value)
     finally:
         torch.set_num_threads(threads)
 
@@ -276,41 +293,41 @@ def finetune_replay(model: StyleBCModel, table: pd.DataFrame, *, config: Finetun
         window_rows = _driver_rows(model, [segments[i].driver_id for i in which])
         window_weights = torch.as_tensor(model.driver_weights[[model.driver_index(segments[i].driver_id) for i in which]], dtype=torch.float32)
     anchor = _Anchor.from_table(model, table, (lambda ids: _driver_rows(model, ids)) if styled else None)
-    generator = torch.Generator().manual_seed(config.seed)
     beta = model.config.nll_beta
 
-    def loss_fn() -> torch.Tensor:
-        loss = torch.zeros(())
-        idx = torch.randint(len(anchor.obs), (min(config.nll_batch, len(anchor.obs)),), generator=generator)
-        if styled:
-            speed, gap = unroll(tuned, net.style_table(window_rows), batch, weights=window_weights)
-            loss = loss + replay_loss(*replay_row_errors(speed, gap, batch), batch, config)
-            if config.nll_weight > 0:
-                mean, log_std = net.style(anchor.obs[idx], net.style_table(anchor.rows[idx]))
-                loss = loss + config.nll_weight * beta_nll(mean, log_std, anchor.act[idx], beta).mean()
-            if config.style_l2 > 0:
-                loss = loss + config.style_l2 * (net.style_table.weight**2).sum(dim=1).mean()
-        if tune_target:
-            speed, gap = unroll(tuned, None, batch)
-            loss = loss + replay_loss(*replay_row_errors(speed, gap, batch), batch, config)
-            if config.nll_weight > 0:
-                mean, log_std = net.target(anchor.obs[idx])
-                loss = loss + config.nll_weight * beta_nll(mean, log_std, anchor.act[idx], beta).mean()
+    def nll_batch(generator: torch.Generator) -> torch.Tensor:
+        return torch.randint(len(anchor.obs), (min(config.nll_batch, len(anchor.obs)),), generator=generator)
+
+    def style_loss(generator: torch.Generator) -> torch.Tensor:
+        speed, gap = unroll(tuned, net.style_table(window_rows), batch, weights=window_weights)
+        loss = replay_loss(*replay_row_errors(speed, gap, batch), batch, config)
+        if config.nll_weight > 0:
+            idx = nll_batch(generator)
+            mean, log_std = net.style(anchor.obs[idx], net.style_table(anchor.rows[idx]))
+            loss = loss + config.nll_weight * beta_nll(mean, log_std, anchor.act[idx], beta).mean()
+        if config.style_l2 > 0:
+            loss = loss + config.style_l2 * (net.style_table.weight**2).sum(dim=1).mean()
         return loss
 
-    for p in net.parameters():
-        p.requires_grad_(False)
-    groups = []
+    def target_loss(generator: torch.Generator) -> torch.Tensor:
+        speed, gap = unroll(tuned, None, batch)
+        loss = replay_loss(*replay_row_errors(speed, gap, batch), batch, config)
+        if config.nll_weight > 0:
+            idx = nll_batch(generator)
+            mean, log_std = net.target(anchor.obs[idx])
+            loss = loss + config.nll_weight * beta_nll(mean, log_std, anchor.act[idx], beta).mean()
+        return loss
+
+    # Two optimisations, each with its own optimiser and gradient clip: a shared clip lets one
+    # policy's large closed-loop gradients starve the other's (measured on the validation split).
+    stages = []
     if styled:
-        groups.append({"params": list(net.style.policy.parameters()) + (list(net.style.shared.parameters()) if config.train_shared else []), "lr": config.lr})
+        groups = [{"params": list(net.style.policy.parameters()) + (list(net.style.shared.parameters()) if config.train_shared else []), "lr": config.lr}]
         if config.tune_styles:
             groups.append({"params": list(net.style_table.parameters()), "lr": config.style_lr})
+        stages.append(("fine-tune style policy", groups, style_loss))
     if tune_target:
-        groups.append({"params": list(net.target.policy.parameters()), "lr": config.lr})
-    for g in groups:
-        for p in g["params"]:
-            p.requires_grad_(True)
-    net.train()
+        stages.append(("fine-tune population policy", [{"params": list(net.target.policy.parameters()), "lr": config.target_lr}], target_loss))
 
     def after(step: int) -> None:
         if on_step is not None:
@@ -319,7 +336,16 @@ def finetune_replay(model: StyleBCModel, table: pd.DataFrame, *, config: Finetun
             net.train()
 
     try:
-        optimise(groups, loss_fn, steps=config.steps, clip=config.clip, seed=config.seed, progress="fine-tune" if progress else None, on_step=after)
+        for label, groups, loss_of in stages:
+            for p in net.parameters():
+                p.requires_grad_(False)
+            for g in groups:
+                for p in g["params"]:
+                    p.requires_grad_(True)
+            net.train()
+            generator = torch.Generator().manual_seed(config.seed)
+            optimise(groups, lambda: loss_of(generator), steps=config.steps, clip=config.clip, seed=config.seed,
+                     progress=label if progress else None, on_step=after)
     finally:
         # As trained: θ_style moves only by Eq. 5, everything else learns by gradient.
         for p in net.parameters():
