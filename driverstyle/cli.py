@@ -259,6 +259,23 @@ def _cmd_demo(args) -> int:
     return 0
 
 
+def _cmd_simulate(args) -> int:
+    from driverstyle.learn.model import load
+    from driverstyle.simulate import assignment_from_flags, load_assignment, simulate
+    from driverstyle.types import DriverstyleError
+
+    if args.assign and (args.share is not None or args.drivers is not None):
+        raise DriverstyleError("--assign A.toml says who is learned; it does not go with --share or --drivers")
+    assignment = load_assignment(args.assign) if args.assign else assignment_from_flags(share=args.share, drivers=args.drivers)
+    info = simulate(args.scenario, load(args.model), args.out, assignment=assignment, record=args.record,
+                    record_every=args.record_every, seed=args.seed, end=args.end, reference_speed=args.reference_speed,
+                    model_path=str(args.model), progress=not args.quiet)
+    print(f"wrote {args.out}: {info['inserted']} vehicles inserted, {info['arrived']} arrived, {info['learned']} learned; "
+          f"{info['collisions']} collisions, {info['teleports']} teleports, {info['emergency_braking_warnings']} emergency-braking warnings; "
+          f"{info['vehicle_updates_per_second']:.0f} vehicle updates/s")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="driverstyle", description="Driver profiles from driving demonstrations.")
     parser.add_argument("--version", action="version", version=f"driverstyle {__version__}")
@@ -415,6 +432,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of every random choice (default: 0)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_cmd_demo)
+
+    p = sub.add_parser("simulate", help="learned drivers in a SUMO scenario of yours (.sumocfg), one batched policy step for all",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("scenario", help="a .sumocfg file, or a built-in scenario name")
+    p.add_argument("--model", required=True, help="model.pt from train")
+    p.add_argument("--out", required=True, help="output folder (run.json, trajectories.parquet, SUMO's outputs)")
+    p.add_argument("--share", type=float, default=None, help="share of departing vehicles driven by learned drivers, in [0, 1] (default: 1)")
+    p.add_argument("--drivers", default=None, help="all | style:NAME | ID,ID,... (default: all of the model's drivers, uniformly)")
+    p.add_argument("--assign", default=None, help="assignment TOML ([default], [vtype.NAME] rules) instead of --share/--drivers")
+    p.add_argument("--record", choices=("learned", "all", "none"), default="learned", help="vehicles written to trajectories.parquet")
+    p.add_argument("--record-every", type=int, default=1, help="write every Nth step (decimation)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the assignment and of SUMO")
+    p.add_argument("--end", type=float, default=None, help="stop at this simulation time, s (default: the config's end)")
+    p.add_argument("--reference-speed", type=float, default=30.0,
+                   help="speed limit of the road the model learned on, m/s: slower lanes scale the policy's inputs (see README)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_simulate)
     return parser
 
 

@@ -1,0 +1,620 @@
+"""``simulate``: learned drivers inside a user's own SUMO scenario, thousands at a time.
+
+An *assignment* says which departing vehicles are learned and who drives them: a rule per vType
+(``[vtype.car]``) and a ``[default]`` rule for every other vehicle, each with a ``share`` of the
+vehicles (drawn per vehicle from the seed) and the ``drivers`` to draw from::
+
+    [default]                       # vehicles of a type without its own rule
+    share = 0.3                     # fraction of them that a learned driver takes, in [0, 1]
+    drivers = "all"                 # every driver of the model, uniformly
+    [vtype.car]
+    drivers = "style:aggressive"    # the model's drivers of one style (share defaults to 1)
+    [vtype.truck]
+    drivers = { "i80-0400-0415:1003" = 2.0, "i80-0400-0415:1010" = 1.0 }   # ids with weights
+
+Every step the learned vehicles' accelerations come from ONE batched forward of the policy (each
+row with its driver's style vector and its own observation history); the speeds are set through
+libsumo (:mod:`driverstyle.sim.network`, which also says what SUMO keeps: traffic lights, right of
+way, lane changes).
+
+The speed-limit transfer
+------------------------
+A policy learned on a 30 m/s highway would drive a 14 m/s street as a highway. Its inputs are
+made relative to the lane's limit by a similarity transform: with ``k = max(1, V_ref / V_lane)``
+(``V_ref`` the limit of the road the model learned on, :data:`REFERENCE_SPEED` unless given;
+``V_lane`` the lane's limit for the vehicle) the policy sees speeds and gaps multiplied by ``k``
+and its acceleration is divided by ``k``. Lengths and speeds scaled alike keep time: the learned
+time headway and the learned fraction of the limit carry over unchanged, while jam gaps and
+accelerations shrink by ``1/k``. On roads as fast as the reference or faster, ``k = 1`` and the
+policy drives exactly as learned. Whatever it asks, a learned vehicle never drives faster than
+the lane's limit times its speed factor (``min(v + a·dt, V_lane·speedFactor)``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import platform
+import shutil
+import tempfile
+import time
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from driverstyle import __version__
+from driverstyle.learn.model import NumpyPolicy
+from driverstyle.learn.observation import features_from_arrays
+from driverstyle.table import atomic_write
+from driverstyle.tomlfile import read_toml
+from driverstyle.types import DriverstyleError, ScenarioError, UnknownDriverError
+
+#: m/s, the speed limit of the built-in car_following highway, where built-in models learn.
+REFERENCE_SPEED = 30.0
+RECORD_CHOICES = ("learned", "all", "none")
+_FLUSH_ROWS = 200_000  # rows buffered before a row group goes to disk: bounds the memory
+
+
+class AssignmentError(DriverstyleError):
+    """An assignment that names an unknown vType, driver or style, or a share outside [0, 1]."""
+
+
+# --------------------------------------------------------------------------------------------
+# Assignment
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, kw_only=True)
+class Rule:
+    """Which share of some vehicles is learned and from which drivers they are drawn.
+
+    ``drivers``: ``"all"``, ``"style:NAME"``, a tuple of driver ids, or a tuple of
+    ``(driver id, weight)`` pairs.
+    """
+
+    share: float = 1.0
+    drivers: str | tuple = "all"
+    where: str = "assignment"
+
+    def __post_init__(self) -> None:
+        if isinstance(self.share, bool) or not isinstance(self.share, (int, float)) or not 0.0 <= self.share <= 1.0:
+            raise AssignmentError(f"{self.where}: share={self.share!r} is outside [0, 1]")
+        d = self.drivers
+        if isinstance(d, str):
+            if not d or (d != "all" and not d.startswith("style:") and not d.strip(",")):
+                raise AssignmentError(f"{self.where}: drivers={d!r}; valid: all, style:NAME, ID,ID,... or a table of ids and weights")
+        elif not isinstance(d, tuple) or not d:
+            raise AssignmentError(f"{self.where}: drivers={d!r} must be all, style:NAME, a list of ids or a table of ids and weights")
+        else:
+            for item in d:
+                weight = item[1] if isinstance(item, tuple) else 1.0
+                if isinstance(weight, bool) or not isinstance(weight, (int, float)) or not (math.isfinite(weight) and weight > 0):
+                    raise AssignmentError(f"{self.where}: driver weight {item!r} must be a positive number")
+
+    def resolve(self, model) -> tuple[np.ndarray, np.ndarray]:
+        """The model's driver indices this rule draws from, and their probabilities."""
+        d = self.drivers
+        if d == "all":
+            ids, weights = list(model.driver_ids), None
+        elif isinstance(d, str) and d.startswith("style:"):
+            style = d[len("style:"):]
+            ids = [i for i in model.driver_ids if model.driver_styles.get(i) == style]
+            if not ids:
+                known = sorted({s for s in model.driver_styles.values() if s})
+                raise UnknownDriverError(f"{self.where}: the model knows no driver of style {style!r}; its styles: {', '.join(known) or 'none'}")
+            weights = None
+        else:
+            items = [s.strip() for s in d.split(",") if s.strip()] if isinstance(d, str) else list(d)
+            ids = [i[0] if isinstance(i, tuple) else str(i) for i in items]
+            weights = [float(i[1]) if isinstance(i, tuple) else 1.0 for i in items]
+        try:
+            index = np.array([model.driver_index(i) for i in ids], dtype=np.int64)
+        except UnknownDriverError as exc:
+            raise UnknownDriverError(f"{self.where}: {exc}") from None
+        if len(index) == 0:
+            raise UnknownDriverError(f"{self.where}: the model knows no drivers")
+        p = np.ones(len(index)) if weights is None else np.asarray(weights, dtype=float)
+        return index, p / p.sum()
+
+    def to_json(self):
+        d = self.drivers
+        return {"share": self.share, "drivers": d if isinstance(d, str) else [list(x) if isinstance(x, tuple) else x for x in d]}
+
+
+@dataclass(frozen=True, kw_only=True)
+class Assignment:
+    """A rule per vType, and a default rule for the vehicles of every other type (None: they
+    stay SUMO's)."""
+
+    default: Rule | None = None
+    vtypes: dict[str, Rule] = field(default_factory=dict)
+
+    def rule_for(self, type_id: str) -> Rule | None:
+        # An envelope copy of a type (after a reload) still follows its type's rule.
+        return self.vtypes.get(type_id, self.default)
+
+    def to_json(self) -> dict:
+        return {"default": None if self.default is None else self.default.to_json(),
+                "vtypes": {k: r.to_json() for k, r in self.vtypes.items()}}
+
+
+def _drivers_value(value, where: str):
+    if isinstance(value, str):
+        return value
+    if isinstance(value, list):
+        return tuple(str(v) for v in value)
+    if isinstance(value, dict):
+        return tuple((str(k), v) for k, v in value.items())
+    raise AssignmentError(f"{where}: drivers={value!r}; valid: all, style:NAME, a list of ids or a table of ids and weights")
+
+
+def _rule(table, where: str, *, default_share: float) -> Rule:
+    if not isinstance(table, dict):
+        raise AssignmentError(f"{where} must be a table with share and drivers")
+    unknown = sorted(set(table) - {"share", "drivers"})
+    if unknown:
+        raise AssignmentError(f"{where}: unknown key {unknown[0]!r}; valid: share, drivers")
+    return Rule(share=table.get("share", default_share), drivers=_drivers_value(table.get("drivers", "all"), where), where=where)
+
+
+def load_assignment(path: str | os.PathLike) -> Assignment:
+    """Read an assignment TOML file (see the module docstring)."""
+    path = Path(path)
+    raw = read_toml(path, AssignmentError, "assignment file")
+    unknown = sorted(set(raw) - {"default", "vtype"})
+    if unknown:
+        raise AssignmentError(f"{path}: unknown section {unknown[0]!r}; valid: [default], [vtype.NAME]")
+    vtypes = raw.get("vtype", {})
+    if not isinstance(vtypes, dict):
+        raise AssignmentError(f"{path}: vtype must be tables [vtype.NAME]")
+    default = _rule(raw["default"], f"{path} [default]", default_share=1.0) if "default" in raw else None
+    rules = {str(name): _rule(t, f"{path} [vtype.{name}]", default_share=1.0) for name, t in vtypes.items()}
+    if default is None and not rules:
+        raise AssignmentError(f"{path}: no [default] and no [vtype.NAME] rule: nothing would be learned")
+    return Assignment(default=default, vtypes=rules)
+
+
+def assignment_from_flags(*, share: float | None = None, drivers: str | None = None) -> Assignment:
+    """``--share F --drivers all|style:NAME|ID,...``: one rule for every vehicle (share 1 by default)."""
+    return Assignment(default=Rule(share=1.0 if share is None else share, drivers=drivers or "all", where="--share/--drivers"))
+
+
+def _vehicle_draw(seed: int, vid: str) -> np.random.Generator:
+    # One generator per vehicle from (seed, its id): the same vehicle gets the same draw whatever
+    # else departs, and a larger share only adds learned vehicles.
+    return np.random.default_rng([int(seed) % 2**63, zlib.crc32(vid.encode())])
+
+
+# --------------------------------------------------------------------------------------------
+# Scenario
+# --------------------------------------------------------------------------------------------
+
+
+def builtin_sumocfgs() -> dict[str, Path]:
+    """Built-in scenarios that ``simulate`` can run: folders of ``sumo_scenarios`` with a
+    ``<name>.sumocfg`` that brings its own demand."""
+    from driverstyle.scenario import scenario_root
+
+    found = {}
+    for folder in sorted(p for p in scenario_root().iterdir() if p.is_dir()):
+        cfg = folder / f"{folder.name}.sumocfg"
+        if cfg.is_file() and "route-files" in cfg.read_text():
+            found[folder.name] = cfg
+    return found
+
+
+def resolve_scenario(scenario: str | os.PathLike):
+    """A ``.sumocfg`` path or a built-in name → the parsed :class:`~driverstyle.sim.network.SumoConfig`."""
+    from driverstyle.sim.network import parse_sumocfg
+
+    text = str(scenario)
+    builtins = builtin_sumocfgs()
+    if text in builtins and not Path(text).exists():
+        return parse_sumocfg(builtins[text])
+    path = Path(text)
+    if path.suffix != ".sumocfg" and not path.is_file():
+        raise ScenarioError(f"{text}: neither a .sumocfg file nor a built-in scenario; built-in: {', '.join(builtins) or 'none'}")
+    return parse_sumocfg(path)
+
+
+# --------------------------------------------------------------------------------------------
+# The speed-limit transfer
+# --------------------------------------------------------------------------------------------
+
+
+def transfer_scale(allowed_speed: np.ndarray, reference_speed: float) -> np.ndarray:
+    """``k = max(1, V_ref / V_lane)`` per vehicle (see the module docstring)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        k = reference_speed / np.asarray(allowed_speed, dtype=float)
+    return np.where(np.isfinite(k), np.maximum(1.0, k), 1.0)
+
+
+def policy_features(speed: np.ndarray, gap: np.ndarray, leader_speed: np.ndarray, k: np.ndarray) -> np.ndarray:
+    """The policy's observation of vehicles in the scaled world: speeds and gaps × k (each of
+    shape (n,) or (n, history+1); k per vehicle)."""
+    kk = k if np.ndim(speed) == 1 else k[:, None]
+    return features_from_arrays(np.nan_to_num(speed) * kk, gap * kk, leader_speed * kk)
+
+
+def next_speed(speed: np.ndarray, scaled_accel: np.ndarray, k: np.ndarray, cap: np.ndarray, dt: float) -> np.ndarray:
+    """The commanded speed (m/s): the policy's acceleration back in real units (÷ k), never
+    below 0 nor above ``cap`` (the lane's limit × the vehicle's speed factor)."""
+    return np.clip(speed + scaled_accel / k * dt, 0.0, cap)
+
+
+# --------------------------------------------------------------------------------------------
+# The trajectory table, streamed
+# --------------------------------------------------------------------------------------------
+
+
+class TrajectoryStream:
+    """Rows of the trajectory table, a row group to disk every :data:`_FLUSH_ROWS` rows.
+
+    A sample at time t is written when the vehicle's next sample (``every`` steps later) is
+    known, with ``accel = (v[t + every·dt] − v[t]) / (every·dt)``: the table's contract holds at
+    any decimation. A vehicle's last sample (it arrived) has no successor and is not written.
+    """
+
+    FLOAT_COLUMNS = ("t", "position", "speed", "accel", "gap", "leader_speed")
+
+    def __init__(self, path: Path) -> None:
+        import pyarrow as pa
+
+        self.path = path
+        self.schema = pa.schema([
+            ("driver_id", pa.string()), ("episode_id", pa.string()), ("t", pa.float64()), ("position", pa.float64()),
+            ("lane", pa.int64()), ("speed", pa.float64()), ("accel", pa.float64()), ("gap", pa.float64()),
+            ("leader_speed", pa.float64()), ("style", pa.string()), ("source", pa.string()),
+            ("vehicle_id", pa.string()), ("vtype", pa.string()), ("learned", pa.bool_()),
+        ])
+        self._writer = None
+        self._chunks: list[dict] = []
+        self._buffered = 0
+        self.rows = 0
+        # Per recorded episode (one contiguous stretch of one vehicle): its strings, by key.
+        self.names: list[tuple[str, str, str, str, str, bool]] = []
+
+    def add(self, keys: np.ndarray, **columns: np.ndarray) -> None:
+        if len(keys) == 0:
+            return
+        self._chunks.append({"key": keys, **columns})
+        self._buffered += len(keys)
+        if self._buffered >= _FLUSH_ROWS:
+            self.flush()
+
+    def flush(self) -> None:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        if not self._chunks:
+            return
+        cat = {name: np.concatenate([c[name] for c in self._chunks]) for name in self._chunks[0]}
+        self._chunks, self._buffered = [], 0
+        names = list(zip(*self.names))
+        strings = [pa.array(col, type=pa.bool_() if j == 5 else pa.string()) for j, col in enumerate(names)]
+        take = pa.array(cat["key"])
+        driver, episode, style, vehicle, vtype, learned = (s.take(take) for s in strings)
+        table = pa.table({
+            "driver_id": driver, "episode_id": episode,
+            **{c: pa.array(cat[c]) for c in ("t", "position")},
+            "lane": pa.array(cat["lane"].astype(np.int64)),
+            **{c: pa.array(cat[c], from_pandas=True) for c in ("speed", "accel", "gap", "leader_speed")},
+            "style": style, "source": pa.array(["sumo"] * len(take), type=pa.string()),
+            "vehicle_id": vehicle, "vtype": vtype, "learned": learned,
+        }, schema=self.schema)
+        if self._writer is None:
+            self._writer = pq.ParquetWriter(self.path, self.schema)
+        self._writer.write_table(table)
+        self.rows += len(take)
+
+    def close(self) -> int:
+        self.flush()
+        if self._writer is not None:
+            self._writer.close()
+        return self.rows
+
+
+# --------------------------------------------------------------------------------------------
+# The run
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class _Tracked:
+    """The tracked vehicles (controlled, or recorded), as parallel arrays in one order."""
+
+    history: int
+    ids: list[str] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        h = self.history + 1
+        self.learned = np.zeros(0, dtype=bool)
+        self.driver = np.zeros(0, dtype=np.int64)
+        self.min_gap = np.zeros(0)
+        self.speed_factor = np.zeros(0)
+        self.record = np.zeros(0, dtype=bool)
+        self.fresh = np.zeros(0, dtype=bool)  # history not yet filled
+        self.hist = {k: np.zeros((0, h)) for k in ("speed", "gap", "leader")}
+        self.key = np.zeros(0, dtype=np.int64)  # episode key in the stream
+        self.prev = {k: np.zeros(0) for k in ("t", "position", "speed", "gap", "leader_speed")}
+        self.prev_lane = np.zeros(0, dtype=np.int64)
+        self.has_prev = np.zeros(0, dtype=bool)
+        self.segment = np.zeros(0, dtype=np.int64)
+
+    def add(self, vid: str, *, learned: bool, driver: int, min_gap: float, speed_factor: float, record: bool, key: int) -> None:
+        self.ids.append(vid)
+        app = lambda a, v: np.append(a, np.asarray([v], dtype=a.dtype))  # noqa: E731
+        self.learned = app(self.learned, learned)
+        self.driver = app(self.driver, driver)
+        self.min_gap = app(self.min_gap, min_gap)
+        self.speed_factor = app(self.speed_factor, speed_factor)
+        self.record = app(self.record, record)
+        self.fresh = app(self.fresh, True)
+        self.key = app(self.key, key)
+        self.has_prev = app(self.has_prev, False)
+        self.segment = app(self.segment, 0)
+        self.prev_lane = app(self.prev_lane, 0)
+        for k in self.hist:
+            self.hist[k] = np.vstack([self.hist[k], np.zeros((1, self.history + 1))])
+        for k in self.prev:
+            self.prev[k] = app(self.prev[k], np.nan)
+
+    def keep(self, mask: np.ndarray) -> None:
+        self.ids = [v for v, m in zip(self.ids, mask) if m]
+        for name in ("learned", "driver", "min_gap", "speed_factor", "record", "fresh", "key", "has_prev", "segment", "prev_lane"):
+            setattr(self, name, getattr(self, name)[mask])
+        self.hist = {k: v[mask] for k, v in self.hist.items()}
+        self.prev = {k: v[mask] for k, v in self.prev.items()}
+
+
+def check_inputs(model, config, assignment: Assignment, *, record: str, record_every: int, reference_speed: float) -> dict:
+    """Every check of a run, before anything starts or is written; returns the resolved rules."""
+    from driverstyle.sim.network import config_vtypes
+
+    if abs(float(model.dt) - config.step_length) > 1e-9:
+        raise ScenarioError(f"{config.path}: step-length {config.step_length:g} s, but the model was trained at dt = {model.dt:g} s; "
+                            "use a config with the model's step or a model trained at this step")
+    if record not in RECORD_CHOICES:
+        raise DriverstyleError(f"record={record!r}; valid: {', '.join(RECORD_CHOICES)}")
+    if isinstance(record_every, bool) or not isinstance(record_every, int) or record_every < 1:
+        raise DriverstyleError(f"record_every={record_every!r} must be a whole number of steps ≥ 1")
+    if not (isinstance(reference_speed, (int, float)) and math.isfinite(reference_speed) and reference_speed > 0):
+        raise DriverstyleError(f"reference_speed={reference_speed!r} must be a positive speed in m/s")
+    known = config_vtypes(config)
+    for name in assignment.vtypes:
+        if name not in known:
+            shown = ", ".join(sorted(known - {"DEFAULT_PEDTYPE", "DEFAULT_BIKETYPE", "DEFAULT_CONTAINERTYPE", "DEFAULT_TAXITYPE", "DEFAULT_RAILTYPE"}))
+            raise AssignmentError(f"assignment names vType {name!r}, which {config.path} does not define; its vTypes: {shown}")
+    resolved = {name: rule.resolve(model) for name, rule in assignment.vtypes.items()}
+    if assignment.default is not None:
+        resolved[None] = assignment.default.resolve(model)
+    return resolved
+
+
+def simulate(
+    scenario,
+    model,
+    out: str | os.PathLike,
+    *,
+    assignment: Assignment | None = None,
+    record: str = "learned",
+    record_every: int = 1,
+    seed: int = 0,
+    end: float | None = None,
+    reference_speed: float = REFERENCE_SPEED,
+    model_path: str | None = None,
+    progress: bool = True,
+) -> dict:
+    """Run ``scenario`` (a ``.sumocfg`` path or built-in name) with the assigned vehicles driven
+    by ``model``; write ``out/run.json``, ``out/trajectories.parquet`` (unless ``record="none"``)
+    and the outputs the config asks SUMO for. Returns run.json's content.
+
+    Everything is checked before anything starts; the outputs are built in a temporary folder
+    beside ``out`` and moved in at the end, so a failed run leaves nothing behind.
+    """
+
+    config = resolve_scenario(scenario)
+    assignment = assignment if assignment is not None else assignment_from_flags()
+    resolved = check_inputs(model, config, assignment, record=record, record_every=record_every, reference_speed=reference_speed)
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise DriverstyleError(f"{out}: exists and is not a folder")
+    if not out.parent.is_dir():
+        raise DriverstyleError(f"{out}: folder {out.parent} does not exist")
+    if end is not None and not (isinstance(end, (int, float)) and math.isfinite(end) and end > config.begin):
+        raise DriverstyleError(f"end={end!r} must be a time in s after the config's begin ({config.begin:g} s)")
+
+    work = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+    try:
+        info = _run(config, model, work, assignment, resolved, record=record, record_every=record_every, seed=seed,
+                    end=end, reference_speed=reference_speed, progress=progress)
+        info.update(model=model_path, scenario=str(config.path))
+        (work / "driverstyle-envelope.add.xml").unlink(missing_ok=True)
+        atomic_write(work / "run.json", lambda tmp: tmp.write_text(json.dumps(info, indent=2)))
+        out.mkdir(exist_ok=True)
+        for f in sorted(work.iterdir(), key=lambda p: p.name == "run.json"):  # run.json last: the completion mark
+            os.replace(f, out / f.name)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    return info
+
+
+def _policy(model):
+    """The mean action over all of the model's drivers, in numpy; its style-vector rows are
+    picked per step (``codes``) for the vehicles of that step."""
+    if model.uses_styles:
+        policy = NumpyPolicy(model, np.arange(len(model.driver_ids)))
+        return policy, policy.codes
+    return NumpyPolicy(model, None), None
+
+
+def _run(config, model, work: Path, assignment: Assignment, resolved: dict, *, record: str, record_every: int, seed: int,
+         end: float | None, reference_speed: float, progress: bool) -> dict:
+    from driverstyle.sim.network import NetworkSim
+
+    policy, codes = _policy(model)
+    history = int(model.config.history)
+    tracked = _Tracked(history)
+    stream = TrajectoryStream(work / "trajectories.parquet") if record != "none" else None
+    learned_by_style: dict[str, int] = {}
+    learned_total = 0
+    dt = config.step_length
+    every_dt = record_every * dt
+    with NetworkSim(config, work, seed=seed, end=end) as sim:
+        stop = sim.end
+        bar = tqdm(total=None if stop is None else round(stop - config.begin, 6), desc="simulate", unit="sim s",
+                   disable=None if progress else True, bar_format=None)
+        t0 = time.perf_counter()
+        steps = 0
+        while sim.running():
+            departed, arrived = sim.step()
+            steps += 1
+            t = sim.time
+            for vid in departed:
+                type_id = sim.vehicle_type(vid)
+                rule_key = type_id if type_id in assignment.vtypes else None
+                rule = assignment.rule_for(type_id)
+                learned, driver = False, -1
+                if rule is not None:
+                    rng = _vehicle_draw(seed, vid)
+                    if rng.random() < rule.share:
+                        index, p = resolved[rule_key]
+                        driver = int(index[rng.choice(len(index), p=p)])
+                        learned = True
+                rec = record == "all" or (record == "learned" and learned)
+                if not (learned or rec):
+                    sim.publish_speed(vid)
+                    continue
+                min_gap = sim.min_gap(type_id)
+                speed_factor = sim.speed_factor(vid)
+                if learned:
+                    sim.take_control(vid, type_id)
+                    learned_total += 1
+                    style = model.driver_styles.get(model.driver_ids[driver]) or ""
+                    learned_by_style[style] = learned_by_style.get(style, 0) + 1
+                sim.track(vid)
+                key = -1
+                if stream is not None and rec:
+                    key = len(stream.names)
+                    who = model.driver_ids[driver] if learned else f"sumo:{vid}"
+                    style = (model.driver_styles.get(who) or "") if learned else ""
+                    stream.names.append((who, vid, style, vid, type_id, learned))
+                tracked.add(vid, learned=learned, driver=driver, min_gap=min_gap, speed_factor=speed_factor, record=rec, key=key)
+            if arrived and tracked.ids:
+                keep = np.array([v not in arrived for v in tracked.ids], dtype=bool)
+                if not keep.all():
+                    tracked.keep(keep)
+            sim.read()
+            if tracked.ids:
+                state = sim.state(tracked.ids, tracked.min_gap)
+                # A teleporting vehicle keeps its place, but starts a new episode when it is back.
+                gone = ~state.present
+                tracked.fresh |= gone
+                tracked.has_prev &= ~gone
+                _update_history(tracked, state)
+                control = tracked.learned & state.present
+                if control.any():
+                    rows = np.flatnonzero(control)
+                    k = transfer_scale(state.allowed_speed[rows], reference_speed)
+                    if codes is not None:
+                        policy.codes = codes[tracked.driver[rows]]
+                    if history:
+                        feats = policy_features(tracked.hist["speed"][rows], tracked.hist["gap"][rows], tracked.hist["leader"][rows], k)
+                    else:
+                        feats = policy_features(state.speed[rows], state.gap[rows], state.leader_speed[rows], k)
+                    cap = state.allowed_speed[rows] * tracked.speed_factor[rows]
+                    target = next_speed(state.speed[rows], policy(feats), k, cap, dt)
+                    sim.command([tracked.ids[i] for i in rows], target)
+                if stream is not None and steps % record_every == 0:
+                    _record(stream, tracked, state, t, every_dt)
+            if steps % 10 == 0:
+                bar.update(round(10 * dt, 6))
+        wall = time.perf_counter() - t0
+        bar.update(max(0.0, round(steps * dt - bar.n, 6)))
+        bar.close()
+        rows = stream.close() if stream is not None else 0
+        versions = _versions()
+        info = {
+            "seed": seed,
+            "sumo_seed": int(seed) % 2**31,
+            "record": record,
+            "record_every": record_every,
+            "assignment": assignment.to_json(),
+            "reference_speed": reference_speed,
+            "step_length": dt,
+            "begin": config.begin,
+            "end": sim.time,
+            "steps": steps,
+            "inserted": sim.inserted,
+            "arrived": sim.arrived,
+            "learned": learned_total,
+            "learned_by_style": learned_by_style,
+            "collisions": sim.collisions,
+            "colliding_vehicles": sim.colliding_vehicles,
+            "teleports": sim.teleports,
+            "envelope_interventions": sim.interventions,
+            "running_max": sim.running_max,
+            "vehicle_updates": sim.vehicle_updates,
+            "wall_seconds": wall,
+            "vehicle_updates_per_second": sim.vehicle_updates / wall if wall > 0 else None,
+            "trajectory_rows": rows,
+            "outputs": sorted(Path(v).name for v in config.outputs.values()),
+            "versions": versions,
+        }
+    info["emergency_braking_warnings"] = sim.emergency_braking_warnings()  # SUMO writes its log out on close
+    return info
+
+
+def _update_history(tracked: _Tracked, state) -> None:
+    """Shift the observation histories by one step; a fresh vehicle's first row stands in for
+    the rows before it appeared (as in training)."""
+    current = {"speed": state.speed, "gap": state.gap, "leader": state.leader_speed}
+    fresh = tracked.fresh & state.present
+    for name, hist in tracked.hist.items():
+        if hist.shape[1] > 1:
+            hist[:, 1:] = hist[:, :-1]
+        hist[:, 0] = current[name]
+        hist[fresh] = current[name][fresh, None]
+    tracked.fresh &= ~state.present
+
+
+def _record(stream: TrajectoryStream, tracked: _Tracked, state, t: float, every_dt: float) -> None:
+    """Write each recorded vehicle's previous sample, now that its accel is known, and keep this one."""
+    rec = tracked.record & state.present
+    emit = rec & tracked.has_prev
+    if emit.any():
+        i = np.flatnonzero(emit)
+        accel = (state.speed[i] - tracked.prev["speed"][i]) / every_dt
+        stream.add(tracked.key[i], t=tracked.prev["t"][i], position=tracked.prev["position"][i], lane=tracked.prev_lane[i],
+                   speed=tracked.prev["speed"][i], accel=accel, gap=tracked.prev["gap"][i], leader_speed=tracked.prev["leader_speed"][i])
+    # A vehicle back from a teleport starts a new episode: a new key with the next segment's name.
+    restart = rec & ~tracked.has_prev & (tracked.segment > 0)
+    for i in np.flatnonzero(restart):
+        who, vid, style, vehicle, vtype, learned = stream.names[tracked.key[i]]
+        tracked.key[i] = len(stream.names)
+        stream.names.append((who, f"{vid}#{tracked.segment[i]}", style, vehicle, vtype, learned))
+    tracked.segment[rec & ~tracked.has_prev] += 1
+    tracked.prev["t"][rec] = t
+    tracked.prev["position"][rec] = state.distance[rec]
+    tracked.prev["speed"][rec] = state.speed[rec]
+    tracked.prev["gap"][rec] = state.gap[rec]
+    tracked.prev["leader_speed"][rec] = state.leader_speed[rec]
+    tracked.prev_lane[rec] = state.lane[rec]
+    tracked.has_prev |= rec
+
+
+def _versions() -> dict:
+    import libsumo
+    import pyarrow
+    import torch
+
+    try:
+        sumo_version = libsumo.getVersion()[1]  # while the simulation runs
+    except Exception:  # noqa: BLE001 - the version is informative only
+        sumo_version = "unknown"
+    return {"driverstyle": __version__, "sumo": sumo_version, "python": platform.python_version(),
+            "numpy": np.__version__, "pyarrow": pyarrow.__version__, "torch": torch.__version__}
