@@ -12,8 +12,9 @@ vehicles (drawn per vehicle from the seed) and the ``drivers`` to draw from::
     [vtype.truck]
     drivers = { "i80-0400-0415:1003" = 2.0, "i80-0400-0415:1010" = 1.0 }   # ids with weights
 
-Every step the learned vehicles' accelerations come from ONE batched forward of the policy (each
-row with its driver's style vector and its own observation history); the speeds are set through
+Every step the learned vehicles' accelerations come from ONE batched forward of the policy
+(:meth:`StyleBCModel.act` with a per-row driver index: each row with its driver's style vector
+and its own observation history); the speeds are set through
 libsumo (:mod:`driverstyle.sim.network`, which also says what SUMO keeps: traffic lights, right of
 way, lane changes).
 
@@ -47,7 +48,8 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from driverstyle import __version__
-from driverstyle.learn.model import NumpyPolicy
+import torch
+
 from driverstyle.learn.observation import features_from_arrays
 from driverstyle.table import atomic_write
 from driverstyle.tomlfile import read_toml
@@ -56,6 +58,7 @@ from driverstyle.types import DriverstyleError, ScenarioError, UnknownDriverErro
 #: m/s, the speed limit of the built-in car_following highway, where built-in models learn.
 REFERENCE_SPEED = 30.0
 RECORD_CHOICES = ("learned", "all", "none")
+_INTERVENTION_TOLERANCE = 0.05  # m/s; a speed this much below the command was SUMO's, not the policy's
 _FLUSH_ROWS = 200_000  # rows buffered before a row group goes to disk: bounds the memory
 
 
@@ -338,6 +341,7 @@ class _Tracked:
         self.speed_factor = np.zeros(0)
         self.record = np.zeros(0, dtype=bool)
         self.fresh = np.zeros(0, dtype=bool)  # history not yet filled
+        self.commanded = np.zeros(0)  # m/s set for this step (NaN: none)
         self.hist = {k: np.zeros((0, h)) for k in ("speed", "gap", "leader")}
         self.key = np.zeros(0, dtype=np.int64)  # episode key in the stream
         self.prev = {k: np.zeros(0) for k in ("t", "position", "speed", "gap", "leader_speed")}
@@ -354,6 +358,7 @@ class _Tracked:
         self.speed_factor = app(self.speed_factor, speed_factor)
         self.record = app(self.record, record)
         self.fresh = app(self.fresh, True)
+        self.commanded = app(self.commanded, np.nan)
         self.key = app(self.key, key)
         self.has_prev = app(self.has_prev, False)
         self.segment = app(self.segment, 0)
@@ -365,7 +370,7 @@ class _Tracked:
 
     def keep(self, mask: np.ndarray) -> None:
         self.ids = [v for v, m in zip(self.ids, mask) if m]
-        for name in ("learned", "driver", "min_gap", "speed_factor", "record", "fresh", "key", "has_prev", "segment", "prev_lane"):
+        for name in ("learned", "driver", "min_gap", "speed_factor", "record", "fresh", "commanded", "key", "has_prev", "segment", "prev_lane"):
             setattr(self, name, getattr(self, name)[mask])
         self.hist = {k: v[mask] for k, v in self.hist.items()}
         self.prev = {k: v[mask] for k, v in self.prev.items()}
@@ -443,23 +448,25 @@ def simulate(
     return info
 
 
-def _policy(model):
-    """The mean action over all of the model's drivers, in numpy; its style-vector rows are
-    picked per step (``codes``) for the vehicles of that step."""
-    if model.uses_styles:
-        policy = NumpyPolicy(model, np.arange(len(model.driver_ids)))
-        return policy, policy.codes
-    return NumpyPolicy(model, None), None
-
-
 def _run(config, model, work: Path, assignment: Assignment, resolved: dict, *, record: str, record_every: int, seed: int,
          end: float | None, reference_speed: float, progress: bool) -> dict:
+    tracked = _Tracked(int(model.config.history))
+    stream = TrajectoryStream(work / "trajectories.parquet") if record != "none" else None
+    # One forward per step over all learned vehicles, on one thread: with several, BLAS threads
+    # spin-wait for each other every step (measured 10x slower on a busy 2-core machine).
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return _loop(config, model, work, assignment, resolved, tracked=tracked, stream=stream, record=record,
+                     record_every=record_every, seed=seed, end=end, reference_speed=reference_speed, progress=progress)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _loop(config, model, work, assignment, resolved, *, tracked, stream, record, record_every, seed, end, reference_speed, progress) -> dict:
     from driverstyle.sim.network import NetworkSim
 
-    policy, codes = _policy(model)
-    history = int(model.config.history)
-    tracked = _Tracked(history)
-    stream = TrajectoryStream(work / "trajectories.parquet") if record != "none" else None
+    history = tracked.history
     learned_by_style: dict[str, int] = {}
     learned_total = 0
     dt = config.step_length
@@ -470,6 +477,7 @@ def _run(config, model, work: Path, assignment: Assignment, resolved: dict, *, r
                    disable=None if progress else True, bar_format=None)
         t0 = time.perf_counter()
         steps = 0
+        interventions, shortfall = 0, 0.0  # vehicle-steps SUMO's safe speed lowered; Σ m/s it took off
         while sim.running():
             departed, arrived = sim.step()
             steps += 1
@@ -486,8 +494,8 @@ def _run(config, model, work: Path, assignment: Assignment, resolved: dict, *, r
                         driver = int(index[rng.choice(len(index), p=p)])
                         learned = True
                 rec = record == "all" or (record == "learned" and learned)
+                sim.subscribe(vid, type_id, odometer=rec)
                 if not (learned or rec):
-                    sim.publish_speed(vid)
                     continue
                 min_gap = sim.min_gap(type_id)
                 speed_factor = sim.speed_factor(vid)
@@ -496,7 +504,6 @@ def _run(config, model, work: Path, assignment: Assignment, resolved: dict, *, r
                     learned_total += 1
                     style = model.driver_styles.get(model.driver_ids[driver]) or ""
                     learned_by_style[style] = learned_by_style.get(style, 0) + 1
-                sim.track(vid)
                 key = -1
                 if stream is not None and rec:
                     key = len(stream.names)
@@ -510,25 +517,29 @@ def _run(config, model, work: Path, assignment: Assignment, resolved: dict, *, r
                     tracked.keep(keep)
             sim.read()
             if tracked.ids:
-                state = sim.state(tracked.ids, tracked.min_gap)
+                state = sim.state(tracked.ids, tracked.min_gap, odometer=stream is not None)
                 # A teleporting vehicle keeps its place, but starts a new episode when it is back.
                 gone = ~state.present
                 tracked.fresh |= gone
                 tracked.has_prev &= ~gone
                 _update_history(tracked, state)
+                with np.errstate(invalid="ignore"):
+                    lowered = state.speed < tracked.commanded - _INTERVENTION_TOLERANCE
+                interventions += int(np.count_nonzero(lowered))
+                shortfall += float(np.sum(tracked.commanded[lowered] - state.speed[lowered]))
+                tracked.commanded[:] = np.nan
                 control = tracked.learned & state.present
                 if control.any():
                     rows = np.flatnonzero(control)
                     k = transfer_scale(state.allowed_speed[rows], reference_speed)
-                    if codes is not None:
-                        policy.codes = codes[tracked.driver[rows]]
                     if history:
                         feats = policy_features(tracked.hist["speed"][rows], tracked.hist["gap"][rows], tracked.hist["leader"][rows], k)
                     else:
                         feats = policy_features(state.speed[rows], state.gap[rows], state.leader_speed[rows], k)
                     cap = state.allowed_speed[rows] * tracked.speed_factor[rows]
-                    target = next_speed(state.speed[rows], policy(feats), k, cap, dt)
-                    sim.command([tracked.ids[i] for i in rows], target)
+                    target = next_speed(state.speed[rows], model.act(feats, tracked.driver[rows]), k, cap, dt)
+                    sim.command([tracked.ids[i] for i in rows.tolist()], target)
+                    tracked.commanded[rows] = target
                 if stream is not None and steps % record_every == 0:
                     _record(stream, tracked, state, t, every_dt)
             if steps % 10 == 0:
@@ -556,7 +567,8 @@ def _run(config, model, work: Path, assignment: Assignment, resolved: dict, *, r
             "collisions": sim.collisions,
             "colliding_vehicles": sim.colliding_vehicles,
             "teleports": sim.teleports,
-            "envelope_interventions": sim.interventions,
+            "envelope_interventions": interventions,
+            "envelope_mean_shortfall": shortfall / interventions if interventions else 0.0,
             "running_max": sim.running_max,
             "vehicle_updates": sim.vehicle_updates,
             "wall_seconds": wall,

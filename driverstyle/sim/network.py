@@ -12,12 +12,18 @@ law, which would otherwise override the controller's; so at departure each contr
 moved to an *envelope* vType: a copy of its own type (length, width, minGap, vClass, maxSpeed,
 decel, emergencyDecel) whose car-following model is Krauss with ``sigma = 0`` and ``tau`` = one
 step. Krauss' safe speed only keeps a vehicle able to stop behind its leader, far behind any
-learned driver's gap, so it binds at junctions, red lights and near-collisions only. How often
-it did bind is counted (:attr:`NetworkSim.interventions`), so a policy that leans on it shows.
+learned driver's gap, so it binds at junctions, red lights, near-collisions and where SUMO's lane-change
+model asks a vehicle to make room. How often it did bind is counted by ``simulate``
+(``envelope_interventions``), so a policy that leans on it shows.
 
-State is read in batches: every vehicle is subscribed once at departure, and one
-``getAllSubscriptionResults`` per step returns them all; per-vehicle calls happen only at
-departure (type, once per vType) and to set the controlled vehicles' speeds.
+State is read in batches: every vehicle is subscribed once at departure (speed, position on its
+lane), every lane publishes its vehicles in order, and one ``getAllSubscriptionResults`` per
+domain and step returns them all; a vehicle's leader on its own lane is the next on the lane's
+list. SUMO's own leader search
+(``VAR_LEADER``, across junctions) is subscribed only for the vehicles first on their lane near
+its end, switched as they get there: subscribing it for all vehicles made SUMO's step 3x slower.
+Per-vehicle calls happen only on events (a departure, a new lane or vType, that switch) and to
+set the controlled vehicles' speeds.
 """
 
 from __future__ import annotations
@@ -46,7 +52,6 @@ SUMO_DEFAULT_TYPES = frozenset({"DEFAULT_VEHTYPE", "DEFAULT_PEDTYPE", "DEFAULT_B
 SUMO_DEFAULT_STEP = 1.0  # s, SUMO's step-length when the config gives none
 LEADER_LOOKAHEAD = 200.0  # m, leader search distance of the subscriptions (the table's GAP_RANGE)
 _EMERGENCY_BRAKING = re.compile(r"performs emergency braking")
-_INTERVENTION_TOLERANCE = 0.05  # m/s; a speed this much below the command is SUMO's, not the controller's
 
 
 @dataclass(frozen=True)
@@ -200,23 +205,33 @@ class NetworkSim:
             raise SimulationError(f"{config.path}: SUMO refused the configuration ({_one_line(exc)})") from None
         NetworkSim._active = self
         self._lib = libsumo
-        # A tracked vehicle (controlled or recorded) publishes these; every other vehicle only
-        # its speed, which its followers need as their leader speed.
-        self.tracked_vars = (libsumo.VAR_SPEED, libsumo.VAR_LANE_INDEX, libsumo.VAR_DISTANCE,
-                             libsumo.VAR_ALLOWED_SPEED, libsumo.VAR_LEADER)
+        self._base_vars = (libsumo.VAR_SPEED, libsumo.VAR_LANEPOSITION)
+        # Every lane publishes its vehicles (one query per lane at the start for its length,
+        # limit and index): the vehicles' lanes and order come from these lists.
+        self._lane_vehicles_key = libsumo.LAST_STEP_VEHICLE_ID_LIST
+        lane_ids = libsumo.lane.getIDList()
+        self._lane_code = {lane_id: i for i, lane_id in enumerate(lane_ids)}
+        self._lane_length = np.array([libsumo.lane.getLength(x) for x in lane_ids], dtype=float)
+        self._lane_speed = np.array([libsumo.lane.getMaxSpeed(x) for x in lane_ids], dtype=float)
+        self._lane_index = np.array([int(x.rsplit("_", 1)[1]) if x.rsplit("_", 1)[-1].isdigit() else 0 for x in lane_ids], dtype=np.int64)
+        for lane_id in lane_ids:
+            libsumo.lane.subscribe(lane_id, (self._lane_vehicles_key,))
         libsumo.simulation.subscribe([libsumo.VAR_DEPARTED_VEHICLES_IDS, libsumo.VAR_ARRIVED_VEHICLES_IDS,
                                       libsumo.VAR_COLLIDING_VEHICLES_NUMBER, libsumo.VAR_TELEPORT_STARTING_VEHICLES_NUMBER,
                                       libsumo.VAR_MIN_EXPECTED_VEHICLES, libsumo.VAR_TIME])
         self._sim_results = libsumo.simulation.getSubscriptionResults()
         self._results: dict = {}
         self._min_gap_of_type: dict[str, float] = {}
+        self._length_of_type: dict[str, float] = {}
+        self._length: dict[str, float] = {}  # m, per vehicle on the network
+        self._vars: dict[str, tuple] = {}
+        self._leader_subscribed: set[str] = set()
+
         self._envelope_of_type: dict[str, str] = {}
         self.inserted = self.arrived = self.collisions = self.colliding_vehicles = self.teleports = 0
         self.vehicle_updates = 0  # Σ over steps of vehicles on the network
-        self.interventions = 0  # controlled vehicle-steps whose speed SUMO's safe speed lowered
         self.running_max = 0
         self._running = 0
-        self._commanded: tuple[list[str], np.ndarray] | None = None
         self._closed = False
 
     # ------------------------------------------------------------------------------------
@@ -241,13 +256,15 @@ class NetworkSim:
             self._min_gap_of_type[type_id] = float(self._lib.vehicletype.getMinGap(type_id))
         return self._min_gap_of_type[type_id]
 
-    def track(self, vid: str) -> None:
-        """Subscribe a departed vehicle to the full state (speed, lane, distance, limit, leader)."""
-        self._lib.vehicle.subscribe(vid, self.tracked_vars, parameters={self._lib.VAR_LEADER: LEADER_LOOKAHEAD})
-
-    def publish_speed(self, vid: str) -> None:
-        """Subscribe an untracked vehicle to its speed only (its followers' leader speed)."""
-        self._lib.vehicle.subscribe(vid, (self._lib.VAR_SPEED,))
+    def subscribe(self, vid: str, type_id: str, *, odometer: bool) -> None:
+        """Subscribe a departed vehicle to what its followers and the table need: speed, lane
+        and position on it (and, with ``odometer``, the distance driven)."""
+        if type_id not in self._length_of_type:
+            self._length_of_type[type_id] = float(self._lib.vehicletype.getLength(type_id))
+        self._length[vid] = self._length_of_type[type_id]
+        variables = self._base_vars + ((self._lib.VAR_DISTANCE,) if odometer else ())
+        self._vars[vid] = variables
+        self._lib.vehicle.subscribe(vid, variables)
 
     def take_control(self, vid: str, type_id: str) -> None:
         """Hand a departed vehicle's car-following to the controller (see the module docstring)."""
@@ -284,6 +301,10 @@ class NetworkSim:
             self.collisions += len(lib.simulation.getCollisions())  # rare: one query then
         self.teleports += int(r[lib.VAR_TELEPORT_STARTING_VEHICLES_NUMBER])
         self._running += len(departed) - len(arrived)
+        for vid in arrived:
+            self._length.pop(vid, None)
+            self._vars.pop(vid, None)
+            self._leader_subscribed.discard(vid)
         self.running_max = max(self.running_max, self._running)
         self.vehicle_updates += self._running
         return departed, set(arrived)
@@ -291,54 +312,99 @@ class NetworkSim:
     def read(self) -> None:
         """The one batch read of every subscribed vehicle for this step (after :meth:`step` and
         the departures' subscriptions)."""
-        self._results = self._lib.vehicle.getAllSubscriptionResults()
-        if self._commanded is not None:
-            ids, target = self._commanded
-            speed = np.array([self._results[v][self._lib.VAR_SPEED] if v in self._results else np.inf for v in ids])
-            self.interventions += int(np.count_nonzero(speed < target - _INTERVENTION_TOLERANCE))
-            self._commanded = None
+        lib = self._lib
+        self._results = results = lib.vehicle.getAllSubscriptionResults()
+        # Each lane's vehicles, upstream first: a vehicle's leader on its lane is the next one.
+        flat: list[str] = []
+        codes = []
+        leader_next = []
+        for lane_id, r in lib.lane.getAllSubscriptionResults().items():
+            on_lane = r[self._lane_vehicles_key]
+            if on_lane:
+                flat.extend(on_lane)
+                codes.append(np.full(len(on_lane), self._lane_code[lane_id]))
+                nxt = np.ones(len(on_lane), dtype=bool)
+                nxt[-1] = False
+                leader_next.append(nxt)
+        n = len(flat)
+        self._row_of = dict(zip(flat, range(n)))
+        k_speed, k_pos = self._base_vars
+        rows = [results[v] for v in flat]
+        self._flat = flat
+        self._speed_all = np.array([r[k_speed] for r in rows], dtype=float)
+        self._pos_all = np.array([r[k_pos] for r in rows], dtype=float)
+        self._code_all = np.concatenate(codes) if codes else np.zeros(0, dtype=np.int64)
+        self._leader_all = np.where(np.concatenate(leader_next), np.arange(1, n + 1), -1) if n else np.zeros(0, dtype=np.int64)
 
-    def state(self, ids: list[str], min_gap: np.ndarray) -> StepState:
-        """The batch-read state of tracked vehicles ``ids``; ``min_gap`` (m) per vehicle is added
-        to SUMO's leader distance to make the table's bumper-to-bumper gap."""
+    def state(self, ids: list[str], min_gap: np.ndarray, *, odometer: bool = True) -> StepState:
+        """The batch-read state of tracked vehicles ``ids``. A vehicle's leader is the next one
+        on its lane; a vehicle first on its lane within :data:`LEADER_LOOKAHEAD` of the lane's
+        end has SUMO's ``VAR_LEADER`` (across junctions) in its subscription instead, switched on
+        and off as it gets there (a call on that event only). ``min_gap`` (m) per vehicle is
+        added to SUMO's leader distance, which excludes it. ``odometer``: read the distance
+        driven (subscribed for recorded vehicles only)."""
         lib, results = self._lib, self._results
         n = len(ids)
-        speed = np.full(n, np.nan)
-        lane = np.full(n, -1, dtype=np.int64)
-        distance = np.full(n, np.nan)
-        allowed = np.full(n, np.nan)
-        dist = np.full(n, np.nan)
-        leader_speed = np.full(n, np.nan)
-        k_speed, k_lane, k_dist, k_allowed, k_leader = self.tracked_vars
-        for i, vid in enumerate(ids):
-            r = results.get(vid)
-            if r is None:
-                continue
-            speed[i] = r[k_speed]
-            lane[i] = r[k_lane]
-            distance[i] = r[k_dist]
-            allowed[i] = r[k_allowed]
-            leader, d = r[k_leader]
-            if leader:
-                lr = results.get(leader)
-                if lr is not None:
-                    dist[i] = d
-                    leader_speed[i] = lr[k_speed]
-        present = (lane >= 0) & np.isfinite(speed)
-        gap = dist + min_gap
+        row_of = self._row_of
+        rows = np.fromiter((row_of.get(v, -1) for v in ids), np.int64, n)
+        if not len(self._speed_all):  # nobody on a lane: all teleporting
+            rows[:] = -1
+            self._flat = [""]
+            self._speed_all = self._pos_all = np.zeros(1)
+            self._code_all = self._leader_all = np.full(1, -1, dtype=np.int64)
+        seen = rows >= 0
+        r = np.where(seen, rows, 0)
+        code = np.where(seen, self._code_all[r], -1)
+        present = code >= 0
+        c = np.maximum(code, 0)
+        lane_length = self._lane_length[c] if len(self._lane_length) else np.zeros(n)
+        speed = np.where(present, self._speed_all[r], np.nan)
+        pos = self._pos_all[r]
+        lead = np.where(present, self._leader_all[r], -1)
+        has = lead >= 0
+        ll = np.maximum(lead, 0)
+        flat, length = self._flat, self._length
+        leader_length = np.array([length.get(flat[j], 0.0) for j in ll.tolist()], dtype=float)
+        gap = np.where(has, self._pos_all[ll] - leader_length - pos, np.nan)
+        leader_speed = np.where(has, self._speed_all[ll], np.nan)
+        # Leaders beyond the lane's end, from SUMO's own search.
+        need = present & ~has & (lane_length - pos < LEADER_LOOKAHEAD)
+        k_leader = lib.VAR_LEADER
+        needing = np.flatnonzero(need)
+        wanted = {ids[i] for i in needing.tolist()}
+        for vid in self._leader_subscribed - wanted:
+            self._leader_subscribed.discard(vid)
+            if vid in self._vars:
+                lib.vehicle.subscribe(vid, self._vars[vid])
+        for i in needing.tolist():
+            vid = ids[i]
+            if vid not in self._leader_subscribed:
+                self._leader_subscribed.add(vid)
+                lib.vehicle.subscribe(vid, self._vars[vid] + (k_leader,), parameters={k_leader: LEADER_LOOKAHEAD})
+                found = lib.vehicle.getSubscriptionResults(vid)[k_leader]
+            else:
+                found = results[vid].get(k_leader, ("", -1.0))
+            leader_id, dist = found
+            j = row_of.get(leader_id, -1) if leader_id else -1
+            if j >= 0 and dist >= 0:
+                gap[i] = dist + min_gap[i]
+                leader_speed[i] = self._speed_all[j]
         with np.errstate(invalid="ignore"):
             none = ~(gap <= LEADER_LOOKAHEAD)
         gap[none] = np.nan
         leader_speed[none] = np.nan
-        return StepState(speed=speed, lane=lane, distance=distance, allowed_speed=allowed, gap=gap,
-                         leader_speed=leader_speed, present=present)
+        k_dist = lib.VAR_DISTANCE
+        distance = (np.array([results[v].get(k_dist, np.nan) if p else np.nan for v, p in zip(ids, present)])
+                    if odometer else np.full(n, np.nan))
+        return StepState(speed=speed, lane=np.where(present, self._lane_index[c], -1), distance=distance,
+                         allowed_speed=np.where(present, self._lane_speed[c], np.nan),
+                         gap=gap, leader_speed=leader_speed, present=present)
 
     def command(self, ids: list[str], speed: np.ndarray) -> None:
         """Set the controlled vehicles' speeds for the next step (m/s)."""
-        set_speed = self._lib.vehicle.setSpeed
+        set_speed = self._lib._libsumo.vehicle_setSpeed  # the C call, without the wrapper's overhead
         for vid, v in zip(ids, speed.tolist()):
             set_speed(vid, v)
-        self._commanded = (ids, np.asarray(speed, dtype=float))
 
     def emergency_braking_warnings(self) -> int:
         """SUMO's "performs emergency braking" warnings so far (from its message log)."""
@@ -399,3 +465,93 @@ def bare_sumo_run(config: SumoConfig, workdir: Path, *, seed: int, end: float | 
         "teleports": int(teleports.group(1)) if teleports else 0,
         "emergency_braking_warnings": emergency,
     }
+
+
+# --------------------------------------------------------------------------------------------
+# Scenarios built from SUMO's own tools (demos, benchmarks, tests)
+# --------------------------------------------------------------------------------------------
+
+#: SUMO's IDM for the built scenarios' cars (the all-IDM reference): a, b, T, s0 as SUMO's
+#: defaults for passenger cars, no speed spread so both sides of a comparison meet the same demand.
+_CAR_VTYPE = ('<vType id="car" carFollowModel="IDM" accel="2.6" decel="4.5" emergencyDecel="9" tau="1.0" minGap="2.5" '
+              'length="5" delta="4" speedFactor="{factor}" speedDev="{dev}"/>')
+
+
+def _sumocfg(path: Path, *, net: str, routes: str, step_length: float, end: float | None, outputs: dict[str, str], extra: str = "") -> Path:
+    out = "".join(f'        <{k} value={quoteattr(v)}/>\n' for k, v in outputs.items())
+    path.write_text(
+        '<?xml version="1.0" encoding="UTF-8"?>\n<configuration>\n'
+        f'    <input>\n        <net-file value="{net}"/>\n        <route-files value="{routes}"/>\n    </input>\n'
+        f'    <time>\n        <step-length value="{step_length:g}"/>\n'
+        + (f'        <end value="{end:g}"/>\n' if end is not None else "")
+        + '    </time>\n'
+        '    <processing>\n        <collision.action value="warn"/>\n        <time-to-teleport value="300"/>\n' + extra + '    </processing>\n'
+        + (f'    <output>\n{out}    </output>\n' if out else "")
+        + '    <report>\n        <no-step-log value="true"/>\n    </report>\n</configuration>\n'
+    )
+    return path
+
+
+def _run_tool(args: list[str], what: str) -> None:
+    import subprocess
+
+    done = subprocess.run(args, capture_output=True, text=True, check=False)
+    if done.returncode != 0:
+        raise SimulationError(f"{what} failed: {(done.stderr or done.stdout).strip().splitlines()[-1:]}")
+
+
+def build_city_grid(folder: str | os.PathLike, *, blocks: int = 3, block_length: float = 200.0, lanes: int = 1,
+                    speed: float = 13.89, trips_until: float = 300.0, period: float = 2.0, seed: int = 0,
+                    step_length: float = 0.1, outputs: dict[str, str] | None = None) -> Path:
+    """A city grid with traffic lights at every inner junction (SUMO's ``netgenerate``) and random
+    car trips (``randomTrips.py``, one every ``period`` s until ``trips_until``), all of vType
+    ``car`` (SUMO's IDM; duarouter copies the vType into the routes file). Returns the
+    ``.sumocfg``; it runs until the last trip arrives."""
+    import sys
+
+    import sumo
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    _run_tool([sumo_binary("netgenerate"), "--grid", "--grid.number", str(blocks + 1), "--grid.length", f"{block_length:g}",
+               "--default.lanenumber", str(lanes), "--default.speed", f"{speed:g}", "--tls.guess", "true",
+               "--no-turnarounds", "true", "--seed", str(seed), "-o", str(folder / "grid.net.xml")], "netgenerate")
+    (folder / "car.add.xml").write_text(f"<additional>\n    {_CAR_VTYPE.format(factor=1.0, dev=0.1)}\n</additional>\n")
+    tools = Path(sumo.SUMO_HOME) / "tools"
+    _run_tool([sys.executable, str(tools / "randomTrips.py"), "-n", str(folder / "grid.net.xml"), "-o", str(folder / "grid.trips.xml"),
+               "-r", str(folder / "grid.rou.xml"), "--additional-files", str(folder / "car.add.xml"), "--trip-attributes", 'type="car"',
+               "-e", f"{trips_until:g}", "-p", f"{period:g}", "--seed", str(seed), "--min-distance", f"{2 * block_length:g}",
+               "--validate", "--fringe-factor", "5"], "randomTrips.py")
+    return _sumocfg(folder / "city_grid.sumocfg", net="grid.net.xml", routes="grid.rou.xml", step_length=step_length,
+                    end=None, outputs={"tripinfo-output": "tripinfo.xml", **(outputs or {})})
+
+
+def build_highway(folder: str | os.PathLike, *, vehicles: int, length: float = 10_000.0, lanes: int = 3, speed: float = 33.33,
+                  depart_speed: float = 20.0, duration: float = 60.0, seed: int = 0, step_length: float = 0.1) -> Path:
+    """A straight highway (``netconvert``) with ``vehicles`` cars of vType ``car`` (SUMO's IDM)
+    spread along it at t = 0, and an inflow at its start that replaces those that leave, so about
+    ``vehicles`` are on the road for ``duration`` s. Returns the ``.sumocfg``."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "highway.nod.xml").write_text(f'<nodes>\n    <node id="start" x="0" y="0"/>\n    <node id="end" x="{length:g}" y="0"/>\n</nodes>\n')
+    (folder / "highway.edg.xml").write_text(f'<edges>\n    <edge id="highway" from="start" to="end" numLanes="{lanes}" speed="{speed:g}"/>\n</edges>\n')
+    _run_tool([sumo_binary("netconvert"), "-n", str(folder / "highway.nod.xml"), "-e", str(folder / "highway.edg.xml"),
+               "-o", str(folder / "highway.net.xml"), "--no-turnarounds", "true"], "netconvert")
+    rng = np.random.default_rng(seed)
+    per_lane = int(np.ceil(vehicles / lanes))
+    spacing = (length - 100.0) / per_lane
+    lines = ['<routes>\n', f'    {_CAR_VTYPE.format(factor=1.0, dev=0.0)}\n', '    <route id="r" edges="highway"/>\n']
+    placed = []
+    for k in range(vehicles):
+        lane, slot = k % lanes, k // lanes
+        pos = length - 50.0 - slot * spacing - rng.uniform(0.0, 0.2 * spacing)
+        placed.append((pos, lane))
+    for k, (pos, lane) in enumerate(placed):
+        lines.append(f'    <vehicle id="v{k}" type="car" route="r" depart="0" departPos="{pos:.2f}" departLane="{lane}" departSpeed="max"/>\n')
+    # Vehicles leave the end at about lanes × density × speed; the same inflow enters at the start.
+    inflow = lanes * (per_lane / length) * depart_speed * 3600.0
+    lines.append(f'    <flow id="in" type="car" route="r" begin="0" end="{duration:g}" vehsPerHour="{inflow:.0f}" departLane="random" departSpeed="max"/>\n')
+    lines.append('</routes>\n')
+    (folder / "highway.rou.xml").write_text("".join(lines))
+    return _sumocfg(folder / "highway.sumocfg", net="highway.net.xml", routes="highway.rou.xml", step_length=step_length,
+                    end=duration, outputs={}, extra='        <max-depart-delay value="5"/>\n')
