@@ -23,6 +23,11 @@ simulation per process, and a crash inside SUMO takes only that run's process wi
 that raises, dies or overruns ``timeout`` is retried once, then recorded as failed, and the others
 go on. Re-running the same grid into the same folder skips the complete runs (resume).
 ``DIR/summary.parquet`` holds one row per run: parameters, metrics, status, error, wall time.
+
+``job = "simulate"`` (with ``model``) runs ``driverstyle simulate`` per run, its axes ``seed``,
+``share``, ``drivers``, ``assignment`` (a TOML file) and ``scenario`` (a ``.sumocfg``, relative
+to the grid file, or a built-in name); each run folder holds simulate's outputs (run.json,
+trajectories.parquet, SUMO's outputs) and metrics.json with run.json's counts.
 """
 
 from __future__ import annotations
@@ -98,13 +103,34 @@ def _job_drive(params: dict, scenario) -> pd.DataFrame:
 JOBS: dict[str, Callable[[dict, object], pd.DataFrame]] = {"generate": _job_generate, "drive": _job_drive}
 
 
+def _job_simulate(params: dict, folder: Path) -> None:
+    from driverstyle.simulate import batch_run
+
+    batch_run(params, folder)
+
+
+def _check_simulate(params: dict, grid_folder: Path) -> dict:
+    from driverstyle.simulate import batch_params
+
+    return batch_params(params, grid_folder)
+
+
+#: Jobs that write their own outputs into the run's folder, metrics.json last: a function
+#: (parameters, folder) → None; their parameters are checked (and their files resolved against
+#: the grid file's folder) by the second function, with their own axes (the third).
+FOLDER_JOBS: dict[str, tuple[Callable[[dict, Path], None], Callable[[dict, Path], dict], frozenset]] = {
+    "simulate": (_job_simulate, _check_simulate,
+                 frozenset({"seed", "share", "assignment", "scenario", "drivers", "record", "record_every", "end", "reference_speed"})),
+}
+
+
 def load_grid(path: str | Path) -> tuple[str, list[Run]]:
     """The job name and the runs of a grid file; every check happens here, before any run."""
     path = Path(path)
     raw = read_toml(path, GridError, "grid file")
     job = raw.get("job")
-    if job not in JOBS:
-        raise GridError(f"{path}: job {job!r} is unknown; valid: {', '.join(JOBS)}")
+    if job not in JOBS and job not in FOLDER_JOBS:
+        raise GridError(f"{path}: job {job!r} is unknown; valid: {', '.join([*JOBS, *FOLDER_JOBS])}")
     known = {"job", "scenario", "mode", "fixed", "axes", "runs", "model"}
     unknown = sorted(set(raw) - known)
     if unknown:
@@ -116,10 +142,10 @@ def load_grid(path: str | Path) -> tuple[str, list[Run]]:
         if not model.is_file():
             raise GridError(f"{path}: model {raw['model']!r} not found")
         fixed["model"] = str(model.resolve())
-    elif job == "drive":
-        raise GridError(f"{path}: a drive grid needs model = \"model.pt\"")
+    elif job in ("drive", *FOLDER_JOBS):
+        raise GridError(f"{path}: a {job} grid needs model = \"model.pt\"")
     axes = raw.get("axes", {})
-    valid_axes = sorted(JOB_AXES | set(SCENARIO_AXES) | {"scenario"})
+    valid_axes = sorted(FOLDER_JOBS[job][2] if job in FOLDER_JOBS else JOB_AXES | set(SCENARIO_AXES) | {"scenario"})
     for name, values in axes.items():
         if name not in valid_axes:
             raise GridError(f"{path}: unknown axis {name!r}; valid: {', '.join(valid_axes)}")
@@ -143,7 +169,13 @@ def load_grid(path: str | Path) -> tuple[str, list[Run]]:
     runs = []
     for combo in combos:
         params = {"job": job, "scenario": scenario, **fixed, **combo}
-        _scenario_of(params)  # unknown scenario or bad override: refuse before anything starts
+        if job in FOLDER_JOBS:
+            try:
+                params = FOLDER_JOBS[job][1](params, path.parent)
+            except DriverstyleError as exc:
+                raise GridError(f"{path}: {exc}") from None
+        else:
+            _scenario_of(params)  # unknown scenario or bad override: refuse before anything starts
         runs.append(Run(run_id(params), params))
     if len({r.run_id for r in runs}) != len(runs):
         raise GridError(f"{path}: two runs have the same parameters")
@@ -162,6 +194,8 @@ def _scenario_of(params: dict):
 
 def _perform(run: Run, folder: Path) -> None:
     """Do one run: write its table, then its metrics (the completion mark). Raises on failure."""
+    if run.params["job"] in FOLDER_JOBS:
+        return FOLDER_JOBS[run.params["job"]][0](run.params, folder)
     t0 = time.perf_counter()
     folder.mkdir(parents=True, exist_ok=True)
     table = JOBS[run.params["job"]](run.params, _scenario_of(run.params))

@@ -28,7 +28,10 @@ and its acceleration is divided by ``k``. Lengths and speeds scaled alike keep t
 time headway and the learned fraction of the limit carry over unchanged, while jam gaps and
 accelerations shrink by ``1/k``. On roads as fast as the reference or faster, ``k = 1`` and the
 policy drives exactly as learned. Whatever it asks, a learned vehicle never drives faster than
-the lane's limit times its speed factor (``min(v + a·dt, V_lane·speedFactor)``).
+the lane's limit times its speed factor by its own acceleration (``min(v + a·dt,
+V_lane·speedFactor)``); where a slower lane begins (a turn inside a junction), SUMO's safe
+speed has already slowed it, and what remains above the new limit it brakes off at its vType's
+comfortable deceleration.
 """
 
 from __future__ import annotations
@@ -243,10 +246,14 @@ def policy_features(speed: np.ndarray, gap: np.ndarray, leader_speed: np.ndarray
     return features_from_arrays(np.nan_to_num(speed) * kk, gap * kk, leader_speed * kk)
 
 
-def next_speed(speed: np.ndarray, scaled_accel: np.ndarray, k: np.ndarray, cap: np.ndarray, dt: float) -> np.ndarray:
+def next_speed(speed: np.ndarray, scaled_accel: np.ndarray, k: np.ndarray, cap: np.ndarray, decel: np.ndarray, dt: float) -> np.ndarray:
     """The commanded speed (m/s): the policy's acceleration back in real units (÷ k), never
-    below 0 nor above ``cap`` (the lane's limit × the vehicle's speed factor)."""
-    return np.clip(speed + scaled_accel / k * dt, 0.0, cap)
+    below 0 and never accelerating above ``cap`` (the lane's limit × the vehicle's speed
+    factor). A vehicle above the cap (its lane has just become slower) brakes toward it at
+    ``decel`` (m/s², its vType's comfortable deceleration) rather than in one step."""
+    wanted = speed + scaled_accel / k * dt
+    ceiling = np.maximum(cap, speed - decel * dt)
+    return np.clip(wanted, 0.0, ceiling)
 
 
 # --------------------------------------------------------------------------------------------
@@ -339,6 +346,7 @@ class _Tracked:
         self.driver = np.zeros(0, dtype=np.int64)
         self.min_gap = np.zeros(0)
         self.speed_factor = np.zeros(0)
+        self.decel = np.zeros(0)  # m/s², the vType's comfortable deceleration
         self.record = np.zeros(0, dtype=bool)
         self.fresh = np.zeros(0, dtype=bool)  # history not yet filled
         self.commanded = np.zeros(0)  # m/s set for this step (NaN: none)
@@ -349,13 +357,14 @@ class _Tracked:
         self.has_prev = np.zeros(0, dtype=bool)
         self.segment = np.zeros(0, dtype=np.int64)
 
-    def add(self, vid: str, *, learned: bool, driver: int, min_gap: float, speed_factor: float, record: bool, key: int) -> None:
+    def add(self, vid: str, *, learned: bool, driver: int, min_gap: float, speed_factor: float, decel: float, record: bool, key: int) -> None:
         self.ids.append(vid)
         app = lambda a, v: np.append(a, np.asarray([v], dtype=a.dtype))  # noqa: E731
         self.learned = app(self.learned, learned)
         self.driver = app(self.driver, driver)
         self.min_gap = app(self.min_gap, min_gap)
         self.speed_factor = app(self.speed_factor, speed_factor)
+        self.decel = app(self.decel, decel)
         self.record = app(self.record, record)
         self.fresh = app(self.fresh, True)
         self.commanded = app(self.commanded, np.nan)
@@ -370,7 +379,7 @@ class _Tracked:
 
     def keep(self, mask: np.ndarray) -> None:
         self.ids = [v for v, m in zip(self.ids, mask) if m]
-        for name in ("learned", "driver", "min_gap", "speed_factor", "record", "fresh", "commanded", "key", "has_prev", "segment", "prev_lane"):
+        for name in ("learned", "driver", "min_gap", "speed_factor", "decel", "record", "fresh", "commanded", "key", "has_prev", "segment", "prev_lane"):
             setattr(self, name, getattr(self, name)[mask])
         self.hist = {k: v[mask] for k, v in self.hist.items()}
         self.prev = {k: v[mask] for k, v in self.prev.items()}
@@ -497,7 +506,7 @@ def _loop(config, model, work, assignment, resolved, *, tracked, stream, record,
                 sim.subscribe(vid, type_id, odometer=rec)
                 if not (learned or rec):
                     continue
-                min_gap = sim.min_gap(type_id)
+                min_gap = sim.type_value(type_id, "MinGap")
                 speed_factor = sim.speed_factor(vid)
                 if learned:
                     sim.take_control(vid, type_id)
@@ -510,7 +519,8 @@ def _loop(config, model, work, assignment, resolved, *, tracked, stream, record,
                     who = model.driver_ids[driver] if learned else f"sumo:{vid}"
                     style = (model.driver_styles.get(who) or "") if learned else ""
                     stream.names.append((who, vid, style, vid, type_id, learned))
-                tracked.add(vid, learned=learned, driver=driver, min_gap=min_gap, speed_factor=speed_factor, record=rec, key=key)
+                tracked.add(vid, learned=learned, driver=driver, min_gap=min_gap, speed_factor=speed_factor,
+                            decel=sim.type_value(type_id, "Decel"), record=rec, key=key)
             if arrived and tracked.ids:
                 keep = np.array([v not in arrived for v in tracked.ids], dtype=bool)
                 if not keep.all():
@@ -537,7 +547,7 @@ def _loop(config, model, work, assignment, resolved, *, tracked, stream, record,
                     else:
                         feats = policy_features(state.speed[rows], state.gap[rows], state.leader_speed[rows], k)
                     cap = state.allowed_speed[rows] * tracked.speed_factor[rows]
-                    target = next_speed(state.speed[rows], model.act(feats, tracked.driver[rows]), k, cap, dt)
+                    target = next_speed(state.speed[rows], model.act(feats, tracked.driver[rows]), k, cap, tracked.decel[rows], dt)
                     sim.command([tracked.ids[i] for i in rows.tolist()], target)
                     tracked.commanded[rows] = target
                 if stream is not None and steps % record_every == 0:
@@ -630,3 +640,51 @@ def _versions() -> dict:
         sumo_version = "unknown"
     return {"driverstyle": __version__, "sumo": sumo_version, "python": platform.python_version(),
             "numpy": np.__version__, "pyarrow": pyarrow.__version__, "torch": torch.__version__}
+
+
+# --------------------------------------------------------------------------------------------
+# The batch job
+# --------------------------------------------------------------------------------------------
+
+#: run.json figures that a batch run's metrics.json (and so summary.parquet) carries.
+BATCH_METRICS = ("inserted", "arrived", "learned", "collisions", "teleports", "emergency_braking_warnings",
+                 "envelope_interventions", "vehicle_updates_per_second", "trajectory_rows")
+
+
+def batch_params(params: dict, base: Path) -> dict:
+    """A simulate run's parameters with its files (scenario, assignment) resolved against the
+    grid file's folder ``base``, checked like ``driverstyle simulate`` checks them."""
+    from driverstyle.learn.model import load
+
+    params = dict(params)
+    for key in ("scenario", "assignment"):
+        value = params.get(key)
+        if isinstance(value, str) and value not in builtin_sumocfgs() and not Path(value).is_absolute():
+            params[key] = str((base / value).resolve())
+    if "assignment" in params and ("share" in params or "drivers" in params):
+        raise DriverstyleError("a simulate run takes an assignment file or share/drivers, not both")
+    config = resolve_scenario(params["scenario"])
+    check_inputs(load(params["model"]), config, _batch_assignment(params), record=params.get("record", "learned"),
+                 record_every=params.get("record_every", 1), reference_speed=params.get("reference_speed", REFERENCE_SPEED))
+    return params
+
+
+def _batch_assignment(params: dict) -> Assignment:
+    if "assignment" in params:
+        return load_assignment(params["assignment"])
+    return assignment_from_flags(share=params.get("share"), drivers=params.get("drivers"))
+
+
+def batch_run(params: dict, folder: Path) -> None:
+    """One simulate run of a batch into ``folder``: the outputs of ``simulate``, then
+    ``metrics.json`` (the run's completion mark)."""
+    from driverstyle.learn.model import load
+
+    t0 = time.perf_counter()
+    info = simulate(params["scenario"], load(params["model"]), folder, assignment=_batch_assignment(params),
+                    record=params.get("record", "learned"), record_every=params.get("record_every", 1), seed=params.get("seed", 0),
+                    end=params.get("end"), reference_speed=params.get("reference_speed", REFERENCE_SPEED),
+                    model_path=params["model"], progress=False)
+    metrics = {k: info[k] for k in BATCH_METRICS}
+    metrics["run_seconds"] = time.perf_counter() - t0
+    atomic_write(folder / "metrics.json", lambda tmp: tmp.write_text(json.dumps(metrics)))

@@ -221,8 +221,7 @@ class NetworkSim:
                                       libsumo.VAR_MIN_EXPECTED_VEHICLES, libsumo.VAR_TIME])
         self._sim_results = libsumo.simulation.getSubscriptionResults()
         self._results: dict = {}
-        self._min_gap_of_type: dict[str, float] = {}
-        self._length_of_type: dict[str, float] = {}
+        self._type_values: dict[tuple[str, str], float] = {}
         self._length: dict[str, float] = {}  # m, per vehicle on the network
         self._vars: dict[str, tuple] = {}
         self._leader_subscribed: set[str] = set()
@@ -250,18 +249,18 @@ class NetworkSim:
         """A departed vehicle's vType (one query per departure, not per step)."""
         return self._lib.vehicle.getTypeID(vid)
 
-    def min_gap(self, type_id: str) -> float:
-        """minGap (m) of a vType, queried once per type: SUMO's leader distance excludes it."""
-        if type_id not in self._min_gap_of_type:
-            self._min_gap_of_type[type_id] = float(self._lib.vehicletype.getMinGap(type_id))
-        return self._min_gap_of_type[type_id]
+    def type_value(self, type_id: str, name: str) -> float:
+        """A vType's ``name`` (``MinGap`` m, ``Decel`` m/s², ``Length`` m...), queried once per
+        type and name."""
+        key = (type_id, name)
+        if key not in self._type_values:
+            self._type_values[key] = float(getattr(self._lib.vehicletype, f"get{name}")(type_id))
+        return self._type_values[key]
 
     def subscribe(self, vid: str, type_id: str, *, odometer: bool) -> None:
         """Subscribe a departed vehicle to what its followers and the table need: speed, lane
         and position on it (and, with ``odometer``, the distance driven)."""
-        if type_id not in self._length_of_type:
-            self._length_of_type[type_id] = float(self._lib.vehicletype.getLength(type_id))
-        self._length[vid] = self._length_of_type[type_id]
+        self._length[vid] = self.type_value(type_id, "Length")
         variables = self._base_vars + ((self._lib.VAR_DISTANCE,) if odometer else ())
         self._vars[vid] = variables
         self._lib.vehicle.subscribe(vid, variables)
@@ -278,7 +277,6 @@ class NetworkSim:
                 getattr(vt, f"set{name}")(envelope, getattr(vt, f"get{name}")(type_id))
             vt.setVehicleClass(envelope, vt.getVehicleClass(type_id))
             self._envelope_of_type[type_id] = envelope
-            self._min_gap_of_type[envelope] = self.min_gap(type_id)
         lib.vehicle.setType(vid, envelope)  # keeps the vehicle's own speed factor
         lib.vehicle.setSpeedMode(vid, SPEED_MODE_ENVELOPE)
 
