@@ -487,8 +487,12 @@ def _loop(config, model, work, assignment, resolved, *, tracked, stream, record,
         t0 = time.perf_counter()
         steps = 0
         interventions, shortfall = 0, 0.0  # vehicle-steps SUMO's safe speed lowered; Σ m/s it took off
+        over_limit = controlled_steps = 0  # learned vehicle-steps above the lane's limit × speed factor; all
+        spent = dict.fromkeys(("sumo_step", "read", "policy", "apply"), 0.0)  # s of the loop in each part
         while sim.running():
+            clock = time.perf_counter()
             departed, arrived = sim.step()
+            spent["sumo_step"] += time.perf_counter() - clock
             steps += 1
             t = sim.time
             for vid in departed:
@@ -525,7 +529,9 @@ def _loop(config, model, work, assignment, resolved, *, tracked, stream, record,
                 keep = np.array([v not in arrived for v in tracked.ids], dtype=bool)
                 if not keep.all():
                     tracked.keep(keep)
+            clock = time.perf_counter()
             sim.read()
+            spent["read"] += time.perf_counter() - clock
             if tracked.ids:
                 state = sim.state(tracked.ids, tracked.min_gap, odometer=stream is not None)
                 # A teleporting vehicle keeps its place, but starts a new episode when it is back.
@@ -547,9 +553,16 @@ def _loop(config, model, work, assignment, resolved, *, tracked, stream, record,
                     else:
                         feats = policy_features(state.speed[rows], state.gap[rows], state.leader_speed[rows], k)
                     cap = state.allowed_speed[rows] * tracked.speed_factor[rows]
-                    target = next_speed(state.speed[rows], model.act(feats, tracked.driver[rows]), k, cap, tracked.decel[rows], dt)
+                    clock = time.perf_counter()
+                    accel = model.act(feats, tracked.driver[rows])
+                    spent["policy"] += time.perf_counter() - clock
+                    target = next_speed(state.speed[rows], accel, k, cap, tracked.decel[rows], dt)
+                    clock = time.perf_counter()
                     sim.command([tracked.ids[i] for i in rows.tolist()], target)
+                    spent["apply"] += time.perf_counter() - clock
                     tracked.commanded[rows] = target
+                    over_limit += int(np.count_nonzero(state.speed[rows] > cap + _INTERVENTION_TOLERANCE))
+                    controlled_steps += len(rows)
                 if stream is not None and steps % record_every == 0:
                     _record(stream, tracked, state, t, every_dt)
             if steps % 10 == 0:
@@ -577,12 +590,17 @@ def _loop(config, model, work, assignment, resolved, *, tracked, stream, record,
             "collisions": sim.collisions,
             "colliding_vehicles": sim.colliding_vehicles,
             "teleports": sim.teleports,
+            "learned_vehicle_steps": controlled_steps,
+            "over_limit_steps": over_limit,
             "envelope_interventions": interventions,
             "envelope_mean_shortfall": shortfall / interventions if interventions else 0.0,
             "running_max": sim.running_max,
             "vehicle_updates": sim.vehicle_updates,
             "wall_seconds": wall,
             "vehicle_updates_per_second": sim.vehicle_updates / wall if wall > 0 else None,
+            # Where the loop's time went: SUMO's step (with its subscriptions), the batch read,
+            # the policy's forward, setting the speeds; the rest is driverstyle's own bookkeeping.
+            "seconds": {**{k: round(v, 3) for k, v in spent.items()}, "other": round(wall - sum(spent.values()), 3)},
             "trajectory_rows": rows,
             "outputs": sorted(Path(v).name for v in config.outputs.values()),
             "versions": versions,

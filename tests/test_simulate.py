@@ -211,3 +211,15 @@ def test_batch_simulate_job_local(world, tmp_path):
         assert (tmp_path / "batch" / "runs" / run_id / "run.json").is_file()
     again = run_batch(grid, tmp_path / "batch", workers=2, progress=False)
     assert again["resumed"].all()
+
+
+@pytest.mark.slow
+def test_city_grid_demo_tiny(tmp_path):
+    demo = Path(__file__).resolve().parents[1] / "demos" / "city_grid.py"
+    done = subprocess.run([sys.executable, str(demo), "--out", str(tmp_path), "--tiny"], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    comparison = json.loads((tmp_path / "comparison.json").read_text())
+    assert comparison["learned"]["learned"] > 0 and comparison["idm"]["learned"] == 0
+    for run in comparison.values():
+        assert run["all_trips_arrived"] and run["collisions"] == 0 and run["teleports"] == 0
+    assert (tmp_path / "comparison.png").stat().st_size > 10_000
