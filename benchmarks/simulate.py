@@ -11,7 +11,8 @@ Must show (issue 14), in one run, both sides on the same config:
    Σ vehicles on the network per step / wall time of the stepping loop for simulate), their
    ratio (target ≥ 0.3), the peak memory of the simulate process (target ≤ 2 GiB, measured on a
    run that also records the trajectories), and collisions with a model trained on the built-in
-   styles (target 0). The two sides alternate `--repeats` times and the medians are reported:
+   styles (target 0) — with SUMO's safe speed capping the policy (the default), how often it did,
+   and, in one more run with `--safety none`, the policy's own collisions. The two sides alternate `--repeats` times and the medians are reported:
    the machine is shared, and one run's figure swings by 2x with the load.
 2. A city grid with traffic lights: learned vehicles (all, and a third) against `sumo` with IDM:
    no collision, no more emergency-braking warnings than IDM, no teleport, every trip arrives;
@@ -73,6 +74,8 @@ def scale(work: Path, model: Path, sizes: list[int], repeats: int, duration: flo
             ours.append(info)
             peak.append(rss)
         info_rec, rss_rec = run_simulate(cfg, model, work / f"sim_{n}_recorded", "--record", "learned")
+        # The policy on its own: SUMO's safe speed off, so every collision is the policy's.
+        raw, _ = run_simulate(cfg, model, work / f"sim_{n}_raw", "--record", "none", "--safety", "none")
         sumo_ups = statistics.median(b["ups"] for b in bare)
         sim_ups = statistics.median(i["vehicle_updates_per_second"] for i in ours)
         rows.append({
@@ -82,10 +85,15 @@ def scale(work: Path, model: Path, sizes: list[int], repeats: int, duration: flo
             "peak_mib": max(peak), "peak_mib_recording": rss_rec, "trajectory_rows": info_rec["trajectory_rows"],
             "collisions": max(i["collisions"] for i in (*ours, info_rec)), "sumo_collisions": max(b["collisions"] for b in bare),
             "teleports": ours[0]["teleports"], "envelope_interventions_share": ours[0]["envelope_interventions"] / max(1, ours[0]["learned_vehicle_steps"]),
+            "envelope_mean_shortfall": ours[0]["envelope_mean_shortfall"], "collisions_without_sumo_safety": raw["collisions"],
+            "seconds_per_step": {k: v / ours[0]["steps"] * 1e3 for k, v in ours[0]["seconds"].items()},
         })
         print(f"{n:>5} vehicles: sumo {sumo_ups:>9.0f} UPS, simulate {sim_ups:>9.0f} UPS, ratio {sim_ups / sumo_ups:.2f} "
               f"({', '.join(f'{x:.2f}' for x in rows[-1]['ratios'])}); peak {max(peak):.0f} MiB "
-              f"({rss_rec:.0f} MiB recording {info_rec['trajectory_rows']} rows); collisions {rows[-1]['collisions']}", flush=True)
+              f"({rss_rec:.0f} MiB recording {info_rec['trajectory_rows']} rows); collisions {rows[-1]['collisions']} "
+              f"(SUMO's safe speed lowered {rows[-1]['envelope_interventions_share']:.0%} of learned vehicle-steps, by "
+              f"{rows[-1]['envelope_mean_shortfall']:.2f} m/s on average; without it: {raw['collisions']} collisions); "
+              f"ms per step: {', '.join(f'{k} {v:.2f}' for k, v in rows[-1]['seconds_per_step'].items())}", flush=True)
     return rows
 
 
@@ -174,11 +182,12 @@ def main() -> None:
         results["styles"] = styles(args.out, model, demos)
     if "scale" not in args.skip:
         results["scale"] = scale(args.out, model, sorted(args.sizes), args.repeats, args.duration)
-        print("\n| vehicles on the highway | road | sumo (IDM) veh. updates/s | simulate veh. updates/s | ratio | peak memory | collisions |")
-        print("|---:|---:|---:|---:|---:|---:|---:|")
+        print("\n| vehicles on the highway | road | sumo (IDM) veh. updates/s | simulate veh. updates/s | ratio | peak memory | collisions | safe speed lowered | collisions without it |")
+        print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
         for r in results["scale"]:
             print(f"| {r['on_network_max']} | {r['length_km']:.0f} km × 3 lanes | {r['sumo_ups']:,.0f} | {r['simulate_ups']:,.0f} | "
-                  f"{r['ratio']:.2f} | {max(r['peak_mib'], r['peak_mib_recording']):.0f} MiB | {r['collisions']} |")
+                  f"{r['ratio']:.2f} | {max(r['peak_mib'], r['peak_mib_recording']):.0f} MiB | {r['collisions']} | "
+                  f"{r['envelope_interventions_share']:.0%} of steps | {r['collisions_without_sumo_safety']} |")
     (args.out / "results.json").write_text(json.dumps(results, indent=2, default=float))
     print(f"\nwrote {args.out / 'results.json'} ({time.perf_counter() - t0:.0f} s)")
 

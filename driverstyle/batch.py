@@ -120,7 +120,7 @@ def _check_simulate(params: dict, grid_folder: Path) -> dict:
 #: the grid file's folder) by the second function, with their own axes (the third).
 FOLDER_JOBS: dict[str, tuple[Callable[[dict, Path], None], Callable[[dict, Path], dict], frozenset]] = {
     "simulate": (_job_simulate, _check_simulate,
-                 frozenset({"seed", "share", "assignment", "scenario", "drivers", "record", "record_every", "end", "reference_speed"})),
+                 frozenset({"seed", "share", "assignment", "scenario", "drivers", "record", "record_every", "end", "reference_speed", "safety"})),
 }
 
 

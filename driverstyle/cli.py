@@ -269,7 +269,7 @@ def _cmd_simulate(args) -> int:
     assignment = load_assignment(args.assign) if args.assign else assignment_from_flags(share=args.share, drivers=args.drivers)
     info = simulate(args.scenario, load(args.model), args.out, assignment=assignment, record=args.record,
                     record_every=args.record_every, seed=args.seed, end=args.end, reference_speed=args.reference_speed,
-                    model_path=str(args.model), progress=not args.quiet)
+                    sumo_safety=args.safety == "sumo", model_path=str(args.model), progress=not args.quiet)
     print(f"wrote {args.out}: {info['inserted']} vehicles inserted, {info['arrived']} arrived, {info['learned']} learned; "
           f"{info['collisions']} collisions, {info['teleports']} teleports, {info['emergency_braking_warnings']} emergency-braking warnings; "
           f"{info['vehicle_updates_per_second']:.0f} vehicle updates/s")
@@ -447,6 +447,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--end", type=float, default=None, help="stop at this simulation time, s (default: the config's end)")
     p.add_argument("--reference-speed", type=float, default=30.0,
                    help="speed limit of the road the model learned on, m/s: slower lanes scale the policy's inputs (see README)")
+    p.add_argument("--safety", choices=("sumo", "none"), default="sumo",
+                   help="sumo: SUMO's safe speed caps the policy (lights, right of way, collisions); "
+                        "none: the policy's speeds as they are, its collisions its own (roads without junctions)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_simulate)
     return parser

@@ -48,11 +48,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import torch
 from tqdm.auto import tqdm
 
 from driverstyle import __version__
-import torch
-
 from driverstyle.learn.observation import features_from_arrays
 from driverstyle.table import atomic_write
 from driverstyle.tomlfile import read_toml
@@ -91,7 +90,7 @@ class Rule:
             raise AssignmentError(f"{self.where}: share={self.share!r} is outside [0, 1]")
         d = self.drivers
         if isinstance(d, str):
-            if not d or (d != "all" and not d.startswith("style:") and not d.strip(",")):
+            if not any(x.strip() for x in d.split(",")):
                 raise AssignmentError(f"{self.where}: drivers={d!r}; valid: all, style:NAME, ID,ID,... or a table of ids and weights")
         elif not isinstance(d, tuple) or not d:
             raise AssignmentError(f"{self.where}: drivers={d!r} must be all, style:NAME, a list of ids or a table of ids and weights")
@@ -107,12 +106,12 @@ class Rule:
         if d == "all":
             ids, weights = list(model.driver_ids), None
         elif isinstance(d, str) and d.startswith("style:"):
-            style = d[len("style:"):]
-            ids = [i for i in model.driver_ids if model.driver_styles.get(i) == style]
-            if not ids:
-                known = sorted({s for s in model.driver_styles.values() if s})
-                raise UnknownDriverError(f"{self.where}: the model knows no driver of style {style!r}; its styles: {', '.join(known) or 'none'}")
-            weights = None
+            from driverstyle.drive import choose_drivers
+
+            try:
+                ids, weights = choose_drivers(model, style=d[len("style:"):]), None
+            except UnknownDriverError as exc:
+                raise UnknownDriverError(f"{self.where}: {exc}") from None
         else:
             items = [s.strip() for s in d.split(",") if s.strip()] if isinstance(d, str) else list(d)
             ids = [i[0] if isinstance(i, tuple) else str(i) for i in items]
@@ -140,7 +139,6 @@ class Assignment:
     vtypes: dict[str, Rule] = field(default_factory=dict)
 
     def rule_for(self, type_id: str) -> Rule | None:
-        # An envelope copy of a type (after a reload) still follows its type's rule.
         return self.vtypes.get(type_id, self.default)
 
     def to_json(self) -> dict:
@@ -420,6 +418,7 @@ def simulate(
     seed: int = 0,
     end: float | None = None,
     reference_speed: float = REFERENCE_SPEED,
+    sumo_safety: bool = True,
     model_path: str | None = None,
     progress: bool = True,
 ) -> dict:
@@ -427,7 +426,9 @@ def simulate(
     by ``model``; write ``out/run.json``, ``out/trajectories.parquet`` (unless ``record="none"``)
     and the outputs the config asks SUMO for. Returns run.json's content.
 
-    Everything is checked before anything starts; the outputs are built in a temporary folder
+    ``sumo_safety=False`` drops SUMO's safe speed from the learned vehicles' speed mode: their
+    collisions are then the policy's own, and traffic lights and right of way are not kept (for
+    roads without junctions). Everything is checked before anything starts; the outputs are built in a temporary folder
     beside ``out`` and moved in at the end, so a failed run leaves nothing behind.
     """
 
@@ -445,7 +446,7 @@ def simulate(
     work = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
     try:
         info = _run(config, model, work, assignment, resolved, record=record, record_every=record_every, seed=seed,
-                    end=end, reference_speed=reference_speed, progress=progress)
+                    end=end, reference_speed=reference_speed, sumo_safety=sumo_safety, progress=progress)
         info.update(model=model_path, scenario=str(config.path))
         (work / "driverstyle-envelope.add.xml").unlink(missing_ok=True)
         atomic_write(work / "run.json", lambda tmp: tmp.write_text(json.dumps(info, indent=2)))
@@ -458,7 +459,7 @@ def simulate(
 
 
 def _run(config, model, work: Path, assignment: Assignment, resolved: dict, *, record: str, record_every: int, seed: int,
-         end: float | None, reference_speed: float, progress: bool) -> dict:
+         end: float | None, reference_speed: float, sumo_safety: bool, progress: bool) -> dict:
     tracked = _Tracked(int(model.config.history))
     stream = TrajectoryStream(work / "trajectories.parquet") if record != "none" else None
     # One forward per step over all learned vehicles, on one thread: with several, BLAS threads
@@ -467,12 +468,14 @@ def _run(config, model, work: Path, assignment: Assignment, resolved: dict, *, r
     torch.set_num_threads(1)
     try:
         return _loop(config, model, work, assignment, resolved, tracked=tracked, stream=stream, record=record,
-                     record_every=record_every, seed=seed, end=end, reference_speed=reference_speed, progress=progress)
+                     record_every=record_every, seed=seed, end=end, reference_speed=reference_speed,
+                     sumo_safety=sumo_safety, progress=progress)
     finally:
         torch.set_num_threads(threads)
 
 
-def _loop(config, model, work, assignment, resolved, *, tracked, stream, record, record_every, seed, end, reference_speed, progress) -> dict:
+def _loop(config, model, work, assignment, resolved, *, tracked, stream, record, record_every, seed, end, reference_speed,
+          sumo_safety, progress) -> dict:
     from driverstyle.sim.network import NetworkSim
 
     history = tracked.history
@@ -480,10 +483,10 @@ def _loop(config, model, work, assignment, resolved, *, tracked, stream, record,
     learned_total = 0
     dt = config.step_length
     every_dt = record_every * dt
-    with NetworkSim(config, work, seed=seed, end=end) as sim:
+    with NetworkSim(config, work, seed=seed, end=end, sumo_safety=sumo_safety) as sim:
         stop = sim.end
         bar = tqdm(total=None if stop is None else round(stop - config.begin, 6), desc="simulate", unit="sim s",
-                   disable=None if progress else True, bar_format=None)
+                   disable=None if progress else True)
         t0 = time.perf_counter()
         steps = 0
         interventions, shortfall = 0, 0.0  # vehicle-steps SUMO's safe speed lowered; Σ m/s it took off
@@ -579,6 +582,7 @@ def _loop(config, model, work, assignment, resolved, *, tracked, stream, record,
             "record_every": record_every,
             "assignment": assignment.to_json(),
             "reference_speed": reference_speed,
+            "sumo_safety": sumo_safety,
             "step_length": dt,
             "begin": config.begin,
             "end": sim.time,
@@ -702,7 +706,7 @@ def batch_run(params: dict, folder: Path) -> None:
     info = simulate(params["scenario"], load(params["model"]), folder, assignment=_batch_assignment(params),
                     record=params.get("record", "learned"), record_every=params.get("record_every", 1), seed=params.get("seed", 0),
                     end=params.get("end"), reference_speed=params.get("reference_speed", REFERENCE_SPEED),
-                    model_path=params["model"], progress=False)
+                    sumo_safety=params.get("safety", "sumo") == "sumo", model_path=params["model"], progress=False)
     metrics = {k: info[k] for k in BATCH_METRICS}
     metrics["run_seconds"] = time.perf_counter() - t0
     atomic_write(folder / "metrics.json", lambda tmp: tmp.write_text(json.dumps(metrics)))

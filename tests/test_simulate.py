@@ -223,3 +223,10 @@ def test_city_grid_demo_tiny(tmp_path):
     for run in comparison.values():
         assert run["all_trips_arrived"] and run["collisions"] == 0 and run["teleports"] == 0
     assert (tmp_path / "comparison.png").stat().st_size > 10_000
+
+
+def test_without_sumo_safety_the_speeds_are_the_policys(world, tmp_path):
+    info = run(world, tmp_path / "out", assignment=assignment_from_flags(share=1.0), sumo_safety=False)
+    assert info["sumo_safety"] is False and info["envelope_interventions"] == 0 and info["learned"] > 0
+    safe = run(world, tmp_path / "safe", assignment=assignment_from_flags(share=1.0))
+    assert safe["envelope_interventions"] > 0  # the grid's lights and junctions: SUMO's safe speed binds

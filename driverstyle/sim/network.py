@@ -45,11 +45,18 @@ from driverstyle.types import DriverstyleError, ScenarioError, SimulationError
 #: lights, stops, the envelope vType's Krauss bound), 8 regard right of way at intersections,
 #: 16 brake hard rather than pass a red light; bits 2 and 4 (max accel / decel) off.
 SPEED_MODE_ENVELOPE = 0b11001
+#: Speed mode without any of SUMO's checks: the controller's speeds as they are, so collisions
+#: are its own (and traffic lights and right of way are not kept: for roads without junctions).
+SPEED_MODE_RAW = 0
 ENVELOPE_BASE_TYPE = "driverstyle_envelope"
 ENVELOPE_SUFFIX = "@driverstyle"
 #: vTypes SUMO defines without a routes file.
 SUMO_DEFAULT_TYPES = frozenset({"DEFAULT_VEHTYPE", "DEFAULT_PEDTYPE", "DEFAULT_BIKETYPE", "DEFAULT_CONTAINERTYPE", "DEFAULT_TAXITYPE", "DEFAULT_RAILTYPE"})
 SUMO_DEFAULT_STEP = 1.0  # s, SUMO's step-length when the config gives none
+#: s, the time gap SUMO's lane-change model keeps for a learned vehicle (front and rear): its
+#: safety check uses the envelope's Krauss with tau = one step, which alone would cut in at a
+#: tenth of a second; lcAssertive = step / this headway scales the gaps it asks back up.
+LANE_CHANGE_HEADWAY = 1.0
 LEADER_LOOKAHEAD = 200.0  # m, leader search distance of the subscriptions (the table's GAP_RANGE)
 _EMERGENCY_BRAKING = re.compile(r"performs emergency braking")
 
@@ -172,7 +179,8 @@ class NetworkSim:
 
     _active: "NetworkSim | None" = None
 
-    def __init__(self, config: SumoConfig, workdir: Path, *, seed: int, end: float | None = None, extra_args: tuple[str, ...] = ()) -> None:
+    def __init__(self, config: SumoConfig, workdir: Path, *, seed: int, end: float | None = None, sumo_safety: bool = True,
+                 extra_args: tuple[str, ...] = ()) -> None:
         import libsumo
 
         if NetworkSim._active is not None:
@@ -186,7 +194,7 @@ class NetworkSim:
         # tau of one step: SUMO warns below that, and the bound stays loose.
         envelope.write_text(
             '<additional>\n'
-            f'    <vType id={quoteattr(ENVELOPE_BASE_TYPE)} carFollowModel="Krauss" sigma="0" tau="{self.dt:.6g}" speedDev="0"/>\n'
+            f'    <vType id={quoteattr(ENVELOPE_BASE_TYPE)} carFollowModel="Krauss" sigma="0" tau="{self.dt:.6g}" speedDev="0" lcAssertive="{self.dt / LANE_CHANGE_HEADWAY:.6g}"/>\n'
             '</additional>\n'
         )
         args = ["-c", str(config.path), "--seed", str(int(seed) % 2**31),
@@ -227,7 +235,9 @@ class NetworkSim:
         self._leader_subscribed: set[str] = set()
 
         self._envelope_of_type: dict[str, str] = {}
-        self.inserted = self.arrived = self.collisions = self.colliding_vehicles = self.teleports = 0
+        self.speed_mode = SPEED_MODE_ENVELOPE if sumo_safety else SPEED_MODE_RAW
+        self.inserted = self.arrived = self.colliding_vehicles = self.teleports = 0
+        self._collided_pairs: set[tuple[str, str]] = set()  # (collider, victim): one collision, however long it lasts
         self.vehicle_updates = 0  # Σ over steps of vehicles on the network
         self.running_max = 0
         self._running = 0
@@ -278,7 +288,12 @@ class NetworkSim:
             vt.setVehicleClass(envelope, vt.getVehicleClass(type_id))
             self._envelope_of_type[type_id] = envelope
         lib.vehicle.setType(vid, envelope)  # keeps the vehicle's own speed factor
-        lib.vehicle.setSpeedMode(vid, SPEED_MODE_ENVELOPE)
+        lib.vehicle.setSpeedMode(vid, self.speed_mode)
+
+    @property
+    def collisions(self) -> int:
+        """Collisions so far: distinct (collider, victim) pairs SUMO reported."""
+        return len(self._collided_pairs)
 
     def speed_factor(self, vid: str) -> float:
         """A departed vehicle's own speed factor (one query per departure)."""
@@ -295,8 +310,8 @@ class NetworkSim:
         self.inserted += len(departed)
         self.arrived += len(arrived)
         if r[lib.VAR_COLLIDING_VEHICLES_NUMBER]:
-            self.colliding_vehicles += int(r[lib.VAR_COLLIDING_VEHICLES_NUMBER])
-            self.collisions += len(lib.simulation.getCollisions())  # rare: one query then
+            self.colliding_vehicles += int(r[lib.VAR_COLLIDING_VEHICLES_NUMBER])  # vehicle-steps in a collision
+            self._collided_pairs.update((c.collider, c.victim) for c in lib.simulation.getCollisions())  # rare: one query then
         self.teleports += int(r[lib.VAR_TELEPORT_STARTING_VEHICLES_NUMBER])
         self._running += len(departed) - len(arrived)
         for vid in arrived:
