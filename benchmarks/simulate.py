@@ -43,13 +43,13 @@ CLI = [sys.executable, "-m", "driverstyle.cli"]
 
 def run_simulate(cfg: Path, model: Path, out: Path, *extra: str) -> tuple[dict, float]:
     """`driverstyle simulate` in its own process: run.json and the process's peak RSS (MiB)."""
-    proc = subprocess.Popen([*CLI, "simulate", str(cfg), "--model", str(model), "--out", str(out), "--quiet", *extra],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    _, status, usage = os.wait4(proc.pid, 0)
-    stdout, stderr = proc.stdout.read(), proc.stderr.read()
-    proc.returncode = os.waitstatus_to_exitcode(status)
-    if proc.returncode != 0:
-        raise SystemExit(f"simulate failed on {cfg}: {stderr.strip().splitlines()[-1:]}")
+    log = out.with_name(out.name + ".stderr")  # SUMO's warnings can fill a pipe: to a file
+    with open(log, "w") as err:
+        proc = subprocess.Popen([*CLI, "simulate", str(cfg), "--model", str(model), "--out", str(out), "--quiet", *extra],
+                                stdout=subprocess.DEVNULL, stderr=err)
+        _, status, usage = os.wait4(proc.pid, 0)
+    if os.waitstatus_to_exitcode(status) != 0:
+        raise SystemExit(f"simulate failed on {cfg}: {log.read_text().strip().splitlines()[-1:]}")
     return json.loads((out / "run.json").read_text()), usage.ru_maxrss / 1024.0
 
 

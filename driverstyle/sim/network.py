@@ -194,7 +194,7 @@ class NetworkSim:
         # tau of one step: SUMO warns below that, and the bound stays loose.
         envelope.write_text(
             '<additional>\n'
-            f'    <vType id={quoteattr(ENVELOPE_BASE_TYPE)} carFollowModel="Krauss" sigma="0" tau="{self.dt:.6g}" speedDev="0" lcAssertive="{self.dt / LANE_CHANGE_HEADWAY:.6g}"/>\n'
+            f'    <vType id={quoteattr(ENVELOPE_BASE_TYPE)} carFollowModel="Krauss" sigma="0" tau="{self.dt:.6g}" speedDev="0"/>\n'
             '</additional>\n'
         )
         args = ["-c", str(config.path), "--seed", str(int(seed) % 2**31),
@@ -289,6 +289,8 @@ class NetworkSim:
             self._envelope_of_type[type_id] = envelope
         lib.vehicle.setType(vid, envelope)  # keeps the vehicle's own speed factor
         lib.vehicle.setSpeedMode(vid, self.speed_mode)
+        # A vType copy does not carry lane-change parameters: set on the vehicle.
+        lib.vehicle.setParameter(vid, "laneChangeModel.lcAssertive", f"{self.dt / LANE_CHANGE_HEADWAY:.6g}")
 
     @property
     def collisions(self) -> int:
