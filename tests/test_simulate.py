@@ -230,3 +230,25 @@ def test_without_sumo_safety_the_speeds_are_the_policys(world, tmp_path):
     assert info["sumo_safety"] is False and info["envelope_interventions"] == 0 and info["learned"] > 0
     safe = run(world, tmp_path / "safe", assignment=assignment_from_flags(share=1.0))
     assert safe["envelope_interventions"] > 0  # the grid's lights and junctions: SUMO's safe speed binds
+
+
+@pytest.mark.slow
+def test_batch_simulate_job_on_ray(world, tmp_path):
+    pytest.importorskip("ray")
+    from driverstyle.batch import run_batch
+
+    grid = tmp_path / "grid.toml"
+    grid.write_text(f'job = "simulate"\nmodel = "{world["model"]}"\nscenario = "{world["cfg"]}"\n[fixed]\nend = 10.0\n[axes]\nseed = [0, 1]\n')
+    summary = run_batch(grid, tmp_path / "batch", workers=2, backend="ray", progress=False)
+    assert (summary["status"] == "complete").all(), summary["error"].tolist()
+    assert (summary["learned"] > 0).all()
+
+
+def test_a_simulate_grid_with_a_bad_assignment_is_refused_before_any_run(world, tmp_path):
+    from driverstyle.batch import GridError, load_grid
+
+    (tmp_path / "a.toml").write_text('[vtype.truck]\ndrivers = "all"\n')
+    grid = tmp_path / "grid.toml"
+    grid.write_text(f'job = "simulate"\nmodel = "{world["model"]}"\nscenario = "{world["cfg"]}"\n[axes]\nassignment = ["a.toml"]\n')
+    with pytest.raises(GridError, match="truck"):
+        load_grid(grid)
