@@ -143,10 +143,22 @@ def test_speed_limit_transfer():
 
 
 def test_learned_vehicles_never_exceed_the_limit_on_the_grid(world, tmp_path):
-    run(world, tmp_path / "out", assignment=assignment_from_flags(share=1.0), reference_speed=60.0)
+    import xml.etree.ElementTree as ET
+
+    # A reference far above the streets' 13.89 m/s: the policy wants to go fast.
+    info = run(world, tmp_path / "out", assignment=assignment_from_flags(share=1.0), reference_speed=60.0, end=None)
     table = pd.read_parquet(tmp_path / "out" / "trajectories.parquet")
-    # 13.89 m/s streets, speed factors of the car vType (speedDev 0.1, SUMO clips at 1.2)
-    assert table["speed"].max() <= 13.89 * 1.2 + 1e-6
+    factor = {t.get("id"): float(t.get("speedFactor")) for t in ET.parse(tmp_path / "out" / "tripinfo.xml").getroot().iter("tripinfo")}
+    assert info["arrived"] == info["inserted"] == len(factor)
+    top = table.groupby("vehicle_id")["speed"].max()
+    limit = pd.Series(factor).reindex(top.index) * 13.89
+    assert (top <= limit + 1e-6).all(), (top - limit).max()
+    assert (top > 0.9 * limit).mean() > 0.5  # and they do drive up to it
+
+
+def test_a_builtin_scenario_by_name(world, tmp_path):
+    info = simulate("city_grid", load(world["model"]), tmp_path / "out", end=10.0, progress=False)
+    assert info["learned"] > 0 and info["scenario"].endswith("city_grid.sumocfg")
 
 
 def bad(argv, capsys):
