@@ -396,8 +396,11 @@ def check_inputs(model, config, assignment: Assignment, *, record: str, record_e
         raise DriverstyleError(f"record_every={record_every!r} must be a whole number of steps ≥ 1")
     if not (isinstance(reference_speed, (int, float)) and math.isfinite(reference_speed) and reference_speed > 0):
         raise DriverstyleError(f"reference_speed={reference_speed!r} must be a positive speed in m/s")
-    known = config_vtypes(config)
+    known, distributions = config_vtypes(config)
     for name in assignment.vtypes:
+        if name in distributions:
+            raise AssignmentError(f"assignment names {name!r}, a vTypeDistribution of {config.path}: a rule matches a vehicle's "
+                                  "own vType, so name the distribution's member types")
         if name not in known:
             shown = ", ".join(sorted(known - {"DEFAULT_PEDTYPE", "DEFAULT_BIKETYPE", "DEFAULT_CONTAINERTYPE", "DEFAULT_TAXITYPE", "DEFAULT_RAILTYPE"}))
             raise AssignmentError(f"assignment names vType {name!r}, which {config.path} does not define; its vTypes: {shown}")

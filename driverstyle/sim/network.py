@@ -139,21 +139,22 @@ def parse_sumocfg(path: str | os.PathLike) -> SumoConfig:
                       route_files=routes, additional_files=additional, outputs=outputs)
 
 
-def config_vtypes(config: SumoConfig) -> set[str]:
-    """Every vType (and vTypeDistribution) id the config's route and additional files define,
-    plus SUMO's default types; streamed, so large routes files cost no memory."""
-    found = set(SUMO_DEFAULT_TYPES)
+def config_vtypes(config: SumoConfig) -> tuple[set[str], set[str]]:
+    """The vType ids the config's route and additional files define (plus SUMO's default
+    types), and their vTypeDistribution ids; streamed, so large routes files cost no memory."""
+    types, distributions = set(SUMO_DEFAULT_TYPES), set()
     for f in (*config.route_files, *config.additional_files):
         try:
             for _, element in ET.iterparse(f, events=("end",)):
-                if element.tag in ("vType", "vTypeDistribution") and element.get("id"):
-                    found.add(element.get("id"))
-                    # A distribution's members are types too.
+                if element.tag == "vType" and element.get("id"):
+                    types.add(element.get("id"))
+                elif element.tag == "vTypeDistribution" and element.get("id"):
+                    distributions.add(element.get("id"))
                 if element.tag in ("vehicle", "flow", "trip", "route"):
                     element.clear()
         except ET.ParseError as exc:
             raise ScenarioError(f"{f}: not a readable SUMO input (XML error: {exc})") from None
-    return found
+    return types, distributions
 
 
 @dataclass(frozen=True)
