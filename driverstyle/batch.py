@@ -23,11 +23,6 @@ simulation per process, and a crash inside SUMO takes only that run's process wi
 that raises, dies or overruns ``timeout`` is retried once, then recorded as failed, and the others
 go on. Re-running the same grid into the same folder skips the complete runs (resume).
 ``DIR/summary.parquet`` holds one row per run: parameters, metrics, status, error, wall time.
-
-``job = "simulate"`` (with ``model``) runs ``driverstyle simulate`` per run, its axes ``seed``,
-``share``, ``drivers``, ``assignment`` (a TOML file) and ``scenario`` (a ``.sumocfg``, relative
-to the grid file, or a built-in name); each run folder holds simulate's outputs (run.json,
-trajectories.parquet, SUMO's outputs) and metrics.json with run.json's counts.
 """
 
 from __future__ import annotations
@@ -103,33 +98,14 @@ def _job_drive(params: dict, scenario) -> pd.DataFrame:
 JOBS: dict[str, Callable[[dict, object], pd.DataFrame]] = {"generate": _job_generate, "drive": _job_drive}
 
 
-def _job_simulate(params: dict, folder: Path) -> None:
-    from driverstyle.simulate import batch_run
-
-    batch_run(params, folder)
-
-
-def _check_simulate(params: dict, grid_folder: Path) -> dict:
-    from driverstyle.simulate import batch_params
-
-    return batch_params(params, grid_folder)
-
-
-#: Jobs that write their own outputs into the run's folder, metrics.json last: a function
-#: (parameters, folder) → None; their parameters are checked (and their files resolved against
-#: the grid file's folder) by the second function, with their own axes (the third).
-FOLDER_JOBS: dict[str, tuple[Callable[[dict, Path], None], Callable[[dict, Path], dict], frozenset]] = {
-    "simulate": (_job_simulate, _check_simulate,
-                 frozenset({"seed", "share", "assignment", "scenario", "drivers", "record", "record_every", "end", "reference_speed", "safety"})),
-}
-
-
 def load_grid(path: str | Path) -> tuple[str, list[Run]]:
     """The job name and the runs of a grid file; every check happens here, before any run."""
     path = Path(path)
     raw = read_toml(path, GridError, "grid file")
+    if raw.get("job") in FOLDER_JOBS:
+        return _load_folder_grid(path, raw)
     job = raw.get("job")
-    if job not in JOBS and job not in FOLDER_JOBS:
+    if job not in JOBS:
         raise GridError(f"{path}: job {job!r} is unknown; valid: {', '.join([*JOBS, *FOLDER_JOBS])}")
     known = {"job", "scenario", "mode", "fixed", "axes", "runs", "model"}
     unknown = sorted(set(raw) - known)
@@ -142,10 +118,10 @@ def load_grid(path: str | Path) -> tuple[str, list[Run]]:
         if not model.is_file():
             raise GridError(f"{path}: model {raw['model']!r} not found")
         fixed["model"] = str(model.resolve())
-    elif job in ("drive", *FOLDER_JOBS):
-        raise GridError(f"{path}: a {job} grid needs model = \"model.pt\"")
+    elif job == "drive":
+        raise GridError(f"{path}: a drive grid needs model = \"model.pt\"")
     axes = raw.get("axes", {})
-    valid_axes = sorted(FOLDER_JOBS[job][2] if job in FOLDER_JOBS else JOB_AXES | set(SCENARIO_AXES) | {"scenario"})
+    valid_axes = sorted(JOB_AXES | set(SCENARIO_AXES) | {"scenario"})
     for name, values in axes.items():
         if name not in valid_axes:
             raise GridError(f"{path}: unknown axis {name!r}; valid: {', '.join(valid_axes)}")
@@ -169,13 +145,7 @@ def load_grid(path: str | Path) -> tuple[str, list[Run]]:
     runs = []
     for combo in combos:
         params = {"job": job, "scenario": scenario, **fixed, **combo}
-        if job in FOLDER_JOBS:
-            try:
-                params = FOLDER_JOBS[job][1](params, path.parent)
-            except DriverstyleError as exc:
-                raise GridError(f"{path}: {exc}") from None
-        else:
-            _scenario_of(params)  # unknown scenario or bad override: refuse before anything starts
+        _scenario_of(params)  # unknown scenario or bad override: refuse before anything starts
         runs.append(Run(run_id(params), params))
     if len({r.run_id for r in runs}) != len(runs):
         raise GridError(f"{path}: two runs have the same parameters")
@@ -194,8 +164,8 @@ def _scenario_of(params: dict):
 
 def _perform(run: Run, folder: Path) -> None:
     """Do one run: write its table, then its metrics (the completion mark). Raises on failure."""
-    if run.params["job"] in FOLDER_JOBS:
-        return FOLDER_JOBS[run.params["job"]][0](run.params, folder)
+    if run.params["job"] in FOLDER_JOBS:  # it writes its own outputs, metrics.json last
+        return FOLDER_JOBS[run.params["job"]].run(run.params, folder)
     t0 = time.perf_counter()
     folder.mkdir(parents=True, exist_ok=True)
     table = JOBS[run.params["job"]](run.params, _scenario_of(run.params))
@@ -357,3 +327,74 @@ def _write_summary(runs: list[Run], records: dict[str, dict], out: Path) -> pd.D
     summary = pd.DataFrame(rows)
     atomic_write(out / "summary.parquet", lambda tmp: summary.to_parquet(tmp, index=False))
     return summary
+
+
+# --------------------------------------------------------------------------------------------
+# Jobs that write their own outputs (simulate)
+# --------------------------------------------------------------------------------------------
+# ``job = "simulate"`` (with ``model``) runs ``driverstyle simulate`` per run: axes ``seed``,
+# ``share``, ``drivers``, ``assignment`` (TOML files) and ``scenario`` (``.sumocfg`` files,
+# relative to the grid file, or built-in names), every combination of them (mode "product");
+# each run folder holds simulate's outputs (run.json, trajectories.parquet, SUMO's outputs) and
+# metrics.json with run.json's counts.
+
+
+@dataclass(frozen=True)
+class FolderJob:
+    """A job that writes its own outputs into the run's folder, metrics.json last."""
+
+    run: Callable[[dict, Path], None]  # (parameters, folder)
+    check: Callable[[dict, Path], dict]  # (parameters, grid file's folder) → checked parameters
+    settings: frozenset  # what [fixed] and [axes] may set
+
+
+def _simulate_run(params: dict, folder: Path) -> None:
+    from driverstyle.simulate import batch_run
+
+    batch_run(params, folder)
+
+
+def _simulate_check(params: dict, grid_folder: Path) -> dict:
+    from driverstyle.simulate import batch_params
+
+    return batch_params(params, grid_folder)
+
+
+FOLDER_JOBS: dict[str, FolderJob] = {
+    "simulate": FolderJob(_simulate_run, _simulate_check, frozenset(
+        {"seed", "share", "assignment", "scenario", "drivers", "record", "record_every", "end", "reference_speed", "safety"})),
+}
+
+
+def _load_folder_grid(path: Path, raw: dict) -> tuple[str, list[Run]]:
+    """:func:`load_grid` for a :data:`FOLDER_JOBS` job: every combination of its axes, each run's
+    parameters checked (files resolved against the grid file's folder) by the job itself."""
+    job = FOLDER_JOBS[raw["job"]]
+    unknown = sorted(set(raw) - {"job", "scenario", "fixed", "axes", "model", "mode"})
+    if unknown:
+        raise GridError(f"{path}: unknown key {unknown[0]!r}; a {raw['job']} grid takes job, model, scenario, mode, [fixed], [axes]")
+    if raw.get("mode", "product") != "product":
+        raise GridError(f"{path}: mode {raw['mode']!r}: a {raw['job']} grid runs every combination of its axes (mode \"product\")")
+    if "model" not in raw:
+        raise GridError(f"{path}: a {raw['job']} grid needs model = \"model.pt\"")
+    model = Path(raw["model"]) if Path(raw["model"]).is_absolute() else path.parent / raw["model"]
+    if not model.is_file():
+        raise GridError(f"{path}: model {raw['model']!r} not found")
+    fixed, axes = dict(raw.get("fixed", {})), dict(raw.get("axes", {}))
+    for name, values in [*((k, [v]) for k, v in fixed.items()), *axes.items()]:
+        if name not in job.settings:
+            raise GridError(f"{path}: unknown setting {name!r}; valid: {', '.join(sorted(job.settings))}")
+        if not isinstance(values, list) or not values:
+            raise GridError(f"{path}: axis {name!r} must be a non-empty list, got {values!r}")
+    names = sorted(axes)
+    runs = []
+    for values in itertools.product(*(axes[n] for n in names)):
+        params = {"job": raw["job"], "scenario": raw.get("scenario"), "model": str(model.resolve()), **fixed, **dict(zip(names, values))}
+        try:
+            params = job.check(params, path.parent)
+        except DriverstyleError as exc:
+            raise GridError(f"{path}: {exc}") from None
+        runs.append(Run(run_id(params), params))
+    if len({r.run_id for r in runs}) != len(runs):
+        raise GridError(f"{path}: two runs have the same parameters")
+    return raw["job"], runs
