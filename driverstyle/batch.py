@@ -166,9 +166,11 @@ def load_grid(path: str | Path) -> tuple[str, list[Run]]:
     """The job name and the runs of a grid file; every check happens here, before any run."""
     path = Path(path)
     raw = read_toml(path, GridError, "grid file")
+    if raw.get("job") in FOLDER_JOBS:
+        return _load_folder_grid(path, raw)
     job = raw.get("job")
     if job not in JOBS:
-        raise GridError(f"{path}: job {job!r} is unknown; valid: {', '.join(JOBS)}")
+        raise GridError(f"{path}: job {job!r} is unknown; valid: {', '.join([*JOBS, *FOLDER_JOBS])}")
     known = {"job", "scenario", "mode", "fixed", "axes", "runs", "model"}
     unknown = sorted(set(raw) - known)
     if unknown:
@@ -243,6 +245,8 @@ def _scenario_of(params: dict):
 def _perform(run: Run, folder: Path, job: Job | None = None) -> None:
     """Do one run: write its table, then its metrics (the completion mark). Raises on failure.
     ``job`` defaults to the one the run names in :data:`JOBS`."""
+    if run.params["job"] in FOLDER_JOBS:  # it writes its own outputs, metrics.json last
+        return FOLDER_JOBS[run.params["job"]].run(run.params, folder)
     t0 = time.perf_counter()
     folder.mkdir(parents=True, exist_ok=True)
     job = job or JOBS[run.params["job"]]
@@ -375,7 +379,7 @@ def _run_ray(pending: list, out: Path, records: dict, bar, *, workers: int, time
                 (folder / STARTED_MARK).unlink(missing_ok=True)
                 # The job goes with the task: a Ray worker imports driverstyle afresh, and would
                 # not see jobs registered in JOBS at run time (the local backend forks and does).
-                running[task.remote(run, folder, JOBS[run.params["job"]])] = [run, attempt, None]
+                running[task.remote(run, folder, JOBS.get(run.params["job"]))] = [run, attempt, None]
             ready, _ = ray.wait(list(running), num_returns=1, timeout=0.2)
             now = time.perf_counter()
             for ref in list(running):
@@ -423,3 +427,74 @@ def _write_summary(runs: list[Run], records: dict[str, dict], out: Path) -> pd.D
     summary = pd.DataFrame(rows)
     atomic_write(out / "summary.parquet", lambda tmp: summary.to_parquet(tmp, index=False))
     return summary
+
+
+# --------------------------------------------------------------------------------------------
+# Jobs that write their own outputs (simulate)
+# --------------------------------------------------------------------------------------------
+# ``job = "simulate"`` (with ``model``) runs ``driverstyle simulate`` per run: axes ``seed``,
+# ``share``, ``drivers``, ``assignment`` (TOML files) and ``scenario`` (``.sumocfg`` files,
+# relative to the grid file, or built-in names), every combination of them (mode "product");
+# each run folder holds simulate's outputs (run.json, trajectories.parquet, SUMO's outputs) and
+# metrics.json with run.json's counts.
+
+
+@dataclass(frozen=True)
+class FolderJob:
+    """A job that writes its own outputs into the run's folder, metrics.json last."""
+
+    run: Callable[[dict, Path], None]  # (parameters, folder)
+    check: Callable[[dict, Path], dict]  # (parameters, grid file's folder) → checked parameters
+    settings: frozenset  # what [fixed] and [axes] may set
+
+
+def _simulate_run(params: dict, folder: Path) -> None:
+    from driverstyle.simulate import batch_run
+
+    batch_run(params, folder)
+
+
+def _simulate_check(params: dict, grid_folder: Path) -> dict:
+    from driverstyle.simulate import batch_params
+
+    return batch_params(params, grid_folder)
+
+
+FOLDER_JOBS: dict[str, FolderJob] = {
+    "simulate": FolderJob(_simulate_run, _simulate_check, frozenset(
+        {"seed", "share", "assignment", "scenario", "drivers", "record", "record_every", "end", "reference_speed", "safety"})),
+}
+
+
+def _load_folder_grid(path: Path, raw: dict) -> tuple[str, list[Run]]:
+    """:func:`load_grid` for a :data:`FOLDER_JOBS` job: every combination of its axes, each run's
+    parameters checked (files resolved against the grid file's folder) by the job itself."""
+    job = FOLDER_JOBS[raw["job"]]
+    unknown = sorted(set(raw) - {"job", "scenario", "fixed", "axes", "model", "mode"})
+    if unknown:
+        raise GridError(f"{path}: unknown key {unknown[0]!r}; a {raw['job']} grid takes job, model, scenario, mode, [fixed], [axes]")
+    if raw.get("mode", "product") != "product":
+        raise GridError(f"{path}: mode {raw['mode']!r}: a {raw['job']} grid runs every combination of its axes (mode \"product\")")
+    if "model" not in raw:
+        raise GridError(f"{path}: a {raw['job']} grid needs model = \"model.pt\"")
+    model = Path(raw["model"]) if Path(raw["model"]).is_absolute() else path.parent / raw["model"]
+    if not model.is_file():
+        raise GridError(f"{path}: model {raw['model']!r} not found")
+    fixed, axes = dict(raw.get("fixed", {})), dict(raw.get("axes", {}))
+    for name, values in [*((k, [v]) for k, v in fixed.items()), *axes.items()]:
+        if name not in job.settings:
+            raise GridError(f"{path}: unknown setting {name!r}; valid: {', '.join(sorted(job.settings))}")
+        if not isinstance(values, list) or not values:
+            raise GridError(f"{path}: axis {name!r} must be a non-empty list, got {values!r}")
+    names = sorted(axes)
+    runs = []
+    for values in itertools.product(*(axes[n] for n in names)):
+        params = {"job": raw["job"], "scenario": raw.get("scenario"), "model": str(model.resolve()), **fixed, **dict(zip(names, values))}
+        try:
+            params = job.check(params, path.parent)
+        except DriverstyleError as exc:
+            raise GridError(f"{path}: {exc}") from None
+        runs.append(Run(run_id(params), params))
+    if len({r.run_id for r in runs}) != len(runs):
+        raise GridError(f"{path}: two runs have the same parameters")
+    return raw["job"], runs

@@ -1,0 +1,573 @@
+"""A user's SUMO scenario (any ``.sumocfg``) through libsumo, with some vehicles' car-following
+handed to an outside controller: the SUMO side of ``driverstyle simulate``.
+
+What SUMO keeps and what the controller gets
+--------------------------------------------
+A *controlled* vehicle's speed is set every step (``setSpeed``) from the controller's
+acceleration. Its speed mode is :data:`SPEED_MODE_ENVELOPE`: SUMO's own safe speed still caps
+the command, so SUMO keeps traffic lights, right of way at junctions, stops and lane changes
+(its own lane-change model), while the limits on acceleration and deceleration are off (the
+controller's braking is its own). SUMO's safe speed also contains the vehicle's car-following
+law, which would otherwise override the controller's; so at departure each controlled vehicle is
+moved to an *envelope* vType: a copy of its own type (length, width, minGap, vClass, maxSpeed,
+decel, emergencyDecel) whose car-following model is Krauss with ``sigma = 0`` and ``tau`` = one
+step. Krauss' safe speed only keeps a vehicle able to stop behind its leader, far behind any
+learned driver's gap, so it binds at junctions, red lights, near-collisions and where SUMO's lane-change
+model asks a vehicle to make room. How often it did bind is counted by ``simulate``
+(``envelope_interventions``), so a policy that leans on it shows.
+
+State is read in batches: every vehicle is subscribed once at departure (speed, position on its
+lane), every lane publishes its vehicles in order, and one ``getAllSubscriptionResults`` per
+domain and step returns them all; a vehicle's leader on its own lane is the next on the lane's
+list. SUMO's own leader search
+(``VAR_LEADER``, across junctions) is subscribed only for the vehicles first on their lane near
+its end, switched as they get there: subscribing it for all vehicles made SUMO's step 3x slower.
+Per-vehicle calls happen only on events (a departure, a new lane or vType, that switch) and to
+set the controlled vehicles' speeds.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import tempfile
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass, field
+from pathlib import Path
+from xml.sax.saxutils import quoteattr
+
+import numpy as np
+
+from driverstyle.sim.sumo import _ensure_sumo_home, sumo_binary
+from driverstyle.types import DriverstyleError, ScenarioError, SimulationError
+
+#: Speed mode of a controlled vehicle (TraCI bits): 1 regard the safe speed (junctions, red
+#: lights, stops, the envelope vType's Krauss bound), 8 regard right of way at intersections,
+#: 16 brake hard rather than pass a red light; bits 2 and 4 (max accel / decel) off.
+SPEED_MODE_ENVELOPE = 0b11001
+#: Speed mode without any of SUMO's checks: the controller's speeds as they are, so collisions
+#: are its own (and traffic lights and right of way are not kept: for roads without junctions).
+SPEED_MODE_RAW = 0
+ENVELOPE_BASE_TYPE = "driverstyle_envelope"
+ENVELOPE_SUFFIX = "@driverstyle"
+#: vTypes SUMO defines without a routes file.
+SUMO_DEFAULT_TYPES = frozenset({"DEFAULT_VEHTYPE", "DEFAULT_PEDTYPE", "DEFAULT_BIKETYPE", "DEFAULT_CONTAINERTYPE", "DEFAULT_TAXITYPE", "DEFAULT_RAILTYPE"})
+SUMO_DEFAULT_STEP = 1.0  # s, SUMO's step-length when the config gives none
+#: s, the time gap SUMO's lane-change model keeps for a learned vehicle (front and rear): its
+#: safety check uses the envelope's Krauss with tau = one step, which alone would cut in at a
+#: tenth of a second; lcAssertive = step / this headway scales the gaps it asks back up.
+LANE_CHANGE_HEADWAY = 1.0
+LEADER_LOOKAHEAD = 200.0  # m, leader search distance of the subscriptions (the table's GAP_RANGE)
+_EMERGENCY_BRAKING = re.compile(r"performs emergency braking")
+
+
+@dataclass(frozen=True)
+class SumoConfig:
+    """The parts of a ``.sumocfg`` that driverstyle needs; paths resolved against its folder."""
+
+    path: Path
+    step_length: float  # s
+    begin: float  # s
+    end: float | None  # s, None: until the last vehicle arrives
+    net_file: Path
+    route_files: tuple[Path, ...]
+    additional_files: tuple[Path, ...]
+    outputs: dict[str, str] = field(default_factory=dict)  # <output> option → file name the config asks for
+
+
+def _values(option: ET.Element | None) -> str | None:
+    return None if option is None else option.get("value")
+
+
+def parse_sumocfg(path: str | os.PathLike) -> SumoConfig:
+    """Read a SUMO configuration file; raises :class:`ScenarioError` naming what is wrong."""
+    path = Path(path)
+    if not path.is_file():
+        raise ScenarioError(f"{path}: no such SUMO configuration file")
+    try:
+        root = ET.parse(path).getroot()
+    except ET.ParseError as exc:
+        raise ScenarioError(f"{path}: not a readable SUMO configuration (XML error: {exc})") from None
+    if root.tag not in ("configuration", "sumoConfiguration"):
+        raise ScenarioError(f"{path}: not a SUMO configuration (root element <{root.tag}>, expected <configuration>)")
+    options = {child.tag: child for section in root for child in section}
+    folder = path.parent
+
+    def files(option: str) -> tuple[Path, ...]:
+        value = _values(options.get(option)) or ""
+        found = []
+        for name in (v.strip() for v in value.split(",")):
+            if not name:
+                continue
+            f = Path(name) if Path(name).is_absolute() else folder / name
+            if not f.is_file():
+                raise ScenarioError(f"{path}: {option} {name!r} does not exist (looked in {f.parent})")
+            found.append(f)
+        return tuple(found)
+
+    def number(option: str, default: float | None) -> float | None:
+        value = _values(options.get(option))
+        if value is None:
+            return default
+        try:
+            x = float(value)
+        except ValueError:
+            raise ScenarioError(f"{path}: {option} {value!r} is not a number of seconds") from None
+        if not np.isfinite(x):
+            raise ScenarioError(f"{path}: {option} {value!r} is not a number of seconds")
+        return x
+
+    nets = files("net-file")
+    if len(nets) != 1:
+        raise ScenarioError(f"{path}: needs exactly one net-file, got {len(nets)}")
+    routes = files("route-files")
+    additional = files("additional-files")
+    step = number("step-length", SUMO_DEFAULT_STEP)
+    if step <= 0:
+        raise ScenarioError(f"{path}: step-length {step} must be > 0")
+    end = number("end", None)
+    end = None if end is not None and end < 0 else end
+    outputs = {}
+    output_section = root.find("output")
+    if output_section is not None:
+        for child in output_section:
+            value = child.get("value", "")
+            # Sub-options (tripinfo-output.write-unfinished) and switches are not files.
+            if "." not in child.tag and value and value.lower() not in ("true", "false"):
+                outputs[child.tag] = value
+    return SumoConfig(path=path, step_length=step, begin=number("begin", 0.0), end=end, net_file=nets[0],
+                      route_files=routes, additional_files=additional, outputs=outputs)
+
+
+def config_vtypes(config: SumoConfig) -> tuple[set[str], set[str]]:
+    """The vType ids the config's route and additional files define (plus SUMO's default
+    types), and their vTypeDistribution ids; streamed, so large routes files cost no memory."""
+    types, distributions = set(SUMO_DEFAULT_TYPES), set()
+    for f in (*config.route_files, *config.additional_files):
+        try:
+            for _, element in ET.iterparse(f, events=("end",)):
+                if element.tag == "vType" and element.get("id"):
+                    types.add(element.get("id"))
+                elif element.tag == "vTypeDistribution" and element.get("id"):
+                    distributions.add(element.get("id"))
+                if element.tag in ("vehicle", "flow", "trip", "route"):
+                    element.clear()
+        except ET.ParseError as exc:
+            raise ScenarioError(f"{f}: not a readable SUMO input (XML error: {exc})") from None
+    return types, distributions
+
+
+@dataclass(frozen=True)
+class StepState:
+    """What one step's batch read gives about a set of vehicles, in their order (SI units)."""
+
+    speed: np.ndarray  # m/s
+    lane: np.ndarray  # int, 0 = rightmost
+    distance: np.ndarray  # m driven since departure (SUMO's odometer)
+    allowed_speed: np.ndarray  # m/s, the lane's limit for the vehicle (without speed factor)
+    gap: np.ndarray  # m bumper to bumper to the leader; NaN without one within LEADER_LOOKAHEAD
+    leader_speed: np.ndarray  # m/s, NaN without a leader
+    present: np.ndarray  # bool: on the road this step (not teleporting)
+
+
+class NetworkSim:
+    """One libsumo run of a user's config. Events (departures, arrivals) come from a simulation
+    subscription; vehicle state from vehicle subscriptions, all read in one call per step.
+
+    >>> sim = NetworkSim(config, outdir, seed=0)          # doctest: +SKIP
+    >>> while sim.running(): departed = sim.step()
+    """
+
+    _active: "NetworkSim | None" = None
+
+    def __init__(self, config: SumoConfig, workdir: Path, *, seed: int, end: float | None = None, sumo_safety: bool = True,
+                 extra_args: tuple[str, ...] = ()) -> None:
+        import libsumo
+
+        if NetworkSim._active is not None:
+            raise DriverstyleError("libsumo runs one simulation per process: close the open NetworkSim first")
+        self.config = config
+        self.dt = config.step_length
+        self.end = end if end is not None else config.end
+        self.workdir = Path(workdir)
+        self.log_path = self.workdir / "sumo-messages.log"
+        envelope = self.workdir / "driverstyle-envelope.add.xml"
+        # tau of one step: SUMO warns below that, and the bound stays loose.
+        envelope.write_text(
+            '<additional>\n'
+            f'    <vType id={quoteattr(ENVELOPE_BASE_TYPE)} carFollowModel="Krauss" sigma="0" tau="{self.dt:.6g}" speedDev="0"/>\n'
+            '</additional>\n'
+        )
+        args = ["-c", str(config.path), "--seed", str(int(seed) % 2**31),
+                "--additional-files", ",".join(str(f) for f in (*config.additional_files, envelope)),
+                "--error-log", str(self.log_path), "--no-warnings", "false", "--no-step-log", "true",
+                "--duration-log.disable", "true"]
+        for option, value in config.outputs.items():
+            args += [f"--{option}", str(self.workdir / Path(value).name)]
+        if self.end is not None:
+            args += ["--end", f"{self.end:.6g}"]
+        args += [str(a) for a in extra_args]
+        _ensure_sumo_home()
+        try:
+            libsumo.start([sumo_binary("sumo"), *args])
+        except Exception as exc:  # libsumo raises its own kinds for every SUMO error
+            raise SimulationError(f"{config.path}: SUMO refused the configuration ({_one_line(exc)})") from None
+        NetworkSim._active = self
+        self._lib = libsumo
+        self._base_vars = (libsumo.VAR_SPEED, libsumo.VAR_LANEPOSITION)
+        # Every lane publishes its vehicles (one query per lane at the start for its length,
+        # limit and index): the vehicles' lanes and order come from these lists.
+        self._lane_vehicles_key = libsumo.LAST_STEP_VEHICLE_ID_LIST
+        lane_ids = libsumo.lane.getIDList()
+        self._lane_code = {lane_id: i for i, lane_id in enumerate(lane_ids)}
+        self._lane_length = np.array([libsumo.lane.getLength(x) for x in lane_ids], dtype=float)
+        self._lane_speed = np.array([libsumo.lane.getMaxSpeed(x) for x in lane_ids], dtype=float)
+        self._lane_index = np.array([int(x.rsplit("_", 1)[1]) if x.rsplit("_", 1)[-1].isdigit() else 0 for x in lane_ids], dtype=np.int64)
+        for lane_id in lane_ids:
+            libsumo.lane.subscribe(lane_id, (self._lane_vehicles_key,))
+        libsumo.simulation.subscribe([libsumo.VAR_DEPARTED_VEHICLES_IDS, libsumo.VAR_ARRIVED_VEHICLES_IDS,
+                                      libsumo.VAR_COLLIDING_VEHICLES_NUMBER, libsumo.VAR_TELEPORT_STARTING_VEHICLES_NUMBER,
+                                      libsumo.VAR_MIN_EXPECTED_VEHICLES, libsumo.VAR_TIME])
+        self._sim_results = libsumo.simulation.getSubscriptionResults()
+        self._results: dict = {}
+        self._type_values: dict[tuple[str, str], float] = {}
+        self._length: dict[str, float] = {}  # m, per vehicle on the network
+        self._vars: dict[str, tuple] = {}
+        self._leader_subscribed: set[str] = set()
+
+        self._envelope_of_type: dict[str, str] = {}
+        self.speed_mode = SPEED_MODE_ENVELOPE if sumo_safety else SPEED_MODE_RAW
+        self.inserted = self.arrived = self.colliding_vehicles = self.teleports = 0
+        self._collided_pairs: set[tuple[str, str]] = set()  # (collider, victim): one collision, however long it lasts
+        self.vehicle_updates = 0  # Σ over steps of vehicles on the network
+        self.running_max = 0
+        self._running = 0
+        self._closed = False
+
+    # ------------------------------------------------------------------------------------
+
+    @property
+    def time(self) -> float:
+        return float(self._sim_results[self._lib.VAR_TIME])
+
+    def running(self) -> bool:
+        """Whether another step is due: before the end time, and vehicles still expected."""
+        if self.end is not None and self.time >= self.end - 1e-9:
+            return False
+        return self.time < self.config.begin + self.dt or self._sim_results[self._lib.VAR_MIN_EXPECTED_VEHICLES] > 0
+
+    def vehicle_type(self, vid: str) -> str:
+        """A departed vehicle's vType (one query per departure, not per step)."""
+        return self._lib.vehicle.getTypeID(vid)
+
+    def type_value(self, type_id: str, name: str) -> float:
+        """A vType's ``name`` (``MinGap`` m, ``Decel`` m/s², ``Length`` m...), queried once per
+        type and name."""
+        key = (type_id, name)
+        if key not in self._type_values:
+            self._type_values[key] = float(getattr(self._lib.vehicletype, f"get{name}")(type_id))
+        return self._type_values[key]
+
+    def subscribe(self, vid: str, type_id: str, *, odometer: bool) -> None:
+        """Subscribe a departed vehicle to what its followers and the table need: speed, lane
+        and position on it (and, with ``odometer``, the distance driven)."""
+        self._length[vid] = self.type_value(type_id, "Length")
+        variables = self._base_vars + ((self._lib.VAR_DISTANCE,) if odometer else ())
+        self._vars[vid] = variables
+        self._lib.vehicle.subscribe(vid, variables)
+
+    def take_control(self, vid: str, type_id: str) -> None:
+        """Hand a departed vehicle's car-following to the controller (see the module docstring)."""
+        lib = self._lib
+        envelope = self._envelope_of_type.get(type_id)
+        if envelope is None:
+            envelope = type_id + ENVELOPE_SUFFIX
+            vt = lib.vehicletype
+            vt.copy(ENVELOPE_BASE_TYPE, envelope)
+            for name in ("Length", "Width", "MinGap", "MaxSpeed", "Decel", "EmergencyDecel", "Accel", "Height"):
+                getattr(vt, f"set{name}")(envelope, getattr(vt, f"get{name}")(type_id))
+            vt.setVehicleClass(envelope, vt.getVehicleClass(type_id))
+            self._envelope_of_type[type_id] = envelope
+        lib.vehicle.setType(vid, envelope)  # keeps the vehicle's own speed factor
+        lib.vehicle.setSpeedMode(vid, self.speed_mode)
+        # A vType copy does not carry lane-change parameters: set on the vehicle.
+        lib.vehicle.setParameter(vid, "laneChangeModel.lcAssertive", f"{self.dt / LANE_CHANGE_HEADWAY:.6g}")
+
+    @property
+    def collisions(self) -> int:
+        """Collisions so far: distinct (collider, victim) pairs SUMO reported."""
+        return len(self._collided_pairs)
+
+    def speed_factor(self, vid: str) -> float:
+        """A departed vehicle's own speed factor (one query per departure)."""
+        return float(self._lib.vehicle.getSpeedFactor(vid))
+
+    def step(self) -> tuple[list[str], set[str]]:
+        """Advance one step; returns the vehicles that departed in it (in SUMO's order) and
+        those that arrived."""
+        lib = self._lib
+        lib.simulationStep()
+        r = self._sim_results = lib.simulation.getSubscriptionResults()
+        departed = list(r[lib.VAR_DEPARTED_VEHICLES_IDS])
+        arrived = r[lib.VAR_ARRIVED_VEHICLES_IDS]
+        self.inserted += len(departed)
+        self.arrived += len(arrived)
+        if r[lib.VAR_COLLIDING_VEHICLES_NUMBER]:
+            self.colliding_vehicles += int(r[lib.VAR_COLLIDING_VEHICLES_NUMBER])  # vehicle-steps in a collision
+            self._collided_pairs.update((c.collider, c.victim) for c in lib.simulation.getCollisions())  # rare: one query then
+        self.teleports += int(r[lib.VAR_TELEPORT_STARTING_VEHICLES_NUMBER])
+        self._running += len(departed) - len(arrived)
+        for vid in arrived:
+            self._length.pop(vid, None)
+            self._vars.pop(vid, None)
+            self._leader_subscribed.discard(vid)
+        self.running_max = max(self.running_max, self._running)
+        self.vehicle_updates += self._running
+        return departed, set(arrived)
+
+    def read(self) -> None:
+        """The one batch read of every subscribed vehicle for this step (after :meth:`step` and
+        the departures' subscriptions)."""
+        lib = self._lib
+        self._results = results = lib.vehicle.getAllSubscriptionResults()
+        # Each lane's vehicles, upstream first: a vehicle's leader on its lane is the next one.
+        flat: list[str] = []
+        codes = []
+        leader_next = []
+        for lane_id, r in lib.lane.getAllSubscriptionResults().items():
+            on_lane = r[self._lane_vehicles_key]
+            if on_lane:
+                flat.extend(on_lane)
+                codes.append(np.full(len(on_lane), self._lane_code[lane_id]))
+                nxt = np.ones(len(on_lane), dtype=bool)
+                nxt[-1] = False
+                leader_next.append(nxt)
+        n = len(flat)
+        self._row_of = dict(zip(flat, range(n)))
+        k_speed, k_pos = self._base_vars
+        rows = [results[v] for v in flat]
+        self._flat = flat
+        self._speed_all = np.array([r[k_speed] for r in rows], dtype=float)
+        self._pos_all = np.array([r[k_pos] for r in rows], dtype=float)
+        self._code_all = np.concatenate(codes) if codes else np.zeros(0, dtype=np.int64)
+        self._leader_all = np.where(np.concatenate(leader_next), np.arange(1, n + 1), -1) if n else np.zeros(0, dtype=np.int64)
+
+    def state(self, ids: list[str], min_gap: np.ndarray, *, odometer: bool = True) -> StepState:
+        """The batch-read state of tracked vehicles ``ids``. A vehicle's leader is the next one
+        on its lane; a vehicle first on its lane within :data:`LEADER_LOOKAHEAD` of the lane's
+        end has SUMO's ``VAR_LEADER`` (across junctions) in its subscription instead, switched on
+        and off as it gets there (a call on that event only). ``min_gap`` (m) per vehicle is
+        added to SUMO's leader distance, which excludes it. ``odometer``: read the distance
+        driven (subscribed for recorded vehicles only)."""
+        lib, results = self._lib, self._results
+        n = len(ids)
+        row_of = self._row_of
+        rows = np.fromiter((row_of.get(v, -1) for v in ids), np.int64, n)
+        if not len(self._speed_all):  # nobody on a lane: all teleporting
+            rows[:] = -1
+            self._flat = [""]
+            self._speed_all = self._pos_all = np.zeros(1)
+            self._code_all = self._leader_all = np.full(1, -1, dtype=np.int64)
+        seen = rows >= 0
+        r = np.where(seen, rows, 0)
+        code = np.where(seen, self._code_all[r], -1)
+        present = code >= 0
+        c = np.maximum(code, 0)
+        lane_length = self._lane_length[c] if len(self._lane_length) else np.zeros(n)
+        speed = np.where(present, self._speed_all[r], np.nan)
+        pos = self._pos_all[r]
+        lead = np.where(present, self._leader_all[r], -1)
+        has = lead >= 0
+        ll = np.maximum(lead, 0)
+        flat, length = self._flat, self._length
+        leader_length = np.array([length.get(flat[j], 0.0) for j in ll.tolist()], dtype=float)
+        gap = np.where(has, self._pos_all[ll] - leader_length - pos, np.nan)
+        leader_speed = np.where(has, self._speed_all[ll], np.nan)
+        # Leaders beyond the lane's end, from SUMO's own search.
+        need = present & ~has & (lane_length - pos < LEADER_LOOKAHEAD)
+        k_leader = lib.VAR_LEADER
+        needing = np.flatnonzero(need)
+        wanted = {ids[i] for i in needing.tolist()}
+        for vid in self._leader_subscribed - wanted:
+            self._leader_subscribed.discard(vid)
+            if vid in self._vars:
+                lib.vehicle.subscribe(vid, self._vars[vid])
+        for i in needing.tolist():
+            vid = ids[i]
+            if vid not in self._leader_subscribed:
+                self._leader_subscribed.add(vid)
+                lib.vehicle.subscribe(vid, self._vars[vid] + (k_leader,), parameters={k_leader: LEADER_LOOKAHEAD})
+                found = lib.vehicle.getSubscriptionResults(vid)[k_leader]
+            else:
+                found = results[vid].get(k_leader, ("", -1.0))
+            leader_id, dist = found
+            j = row_of.get(leader_id, -1) if leader_id else -1
+            if j >= 0 and dist >= 0:
+                gap[i] = dist + min_gap[i]
+                leader_speed[i] = self._speed_all[j]
+        with np.errstate(invalid="ignore"):
+            none = ~(gap <= LEADER_LOOKAHEAD)
+        gap[none] = np.nan
+        leader_speed[none] = np.nan
+        k_dist = lib.VAR_DISTANCE
+        distance = (np.array([results[v].get(k_dist, np.nan) if p else np.nan for v, p in zip(ids, present)])
+                    if odometer else np.full(n, np.nan))
+        return StepState(speed=speed, lane=np.where(present, self._lane_index[c], -1), distance=distance,
+                         allowed_speed=np.where(present, self._lane_speed[c], np.nan),
+                         gap=gap, leader_speed=leader_speed, present=present)
+
+    def command(self, ids: list[str], speed: np.ndarray) -> None:
+        """Set the controlled vehicles' speeds for the next step (m/s)."""
+        set_speed = self._lib._libsumo.vehicle_setSpeed  # the C call, without the wrapper's overhead
+        for vid, v in zip(ids, speed.tolist()):
+            set_speed(vid, v)
+
+    def emergency_braking_warnings(self) -> int:
+        """SUMO's "performs emergency braking" warnings so far (from its message log)."""
+        if not self.log_path.is_file():
+            return 0
+        with open(self.log_path, encoding="utf-8", errors="replace") as f:
+            return sum(1 for line in f if _EMERGENCY_BRAKING.search(line))
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._lib.close()
+        except Exception:  # noqa: BLE001 - closing after a crash is not an error
+            pass
+        NetworkSim._active = None
+
+    def __enter__(self) -> "NetworkSim":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _one_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    return text if len(text) <= 200 else text[:197] + "..."
+
+
+def bare_sumo_run(config: SumoConfig, workdir: Path, *, seed: int, end: float | None = None, extra_args: tuple[str, ...] = ()) -> dict:
+    """Run the ``sumo`` binary itself on ``config`` (its own car-following for every vehicle):
+    the reference of the throughput benchmark. Returns its vehicle updates per second (SUMO's
+    own "UPS" statistic), wall seconds of its simulation loop, and its warnings."""
+    import subprocess
+
+    log = Path(workdir) / "bare-sumo-messages.log"
+    args = [sumo_binary("sumo"), "-c", str(config.path), "--seed", str(int(seed) % 2**31), "--error-log", str(log),
+            "--no-warnings", "false", "--no-step-log", "true", "--duration-log.statistics", "true",
+            *(a for option, value in config.outputs.items() for a in (f"--{option}", str(Path(workdir) / ("bare-" + Path(value).name))))]
+    if end is not None:
+        args += ["--end", f"{end:.6g}"]
+    args += [str(a) for a in extra_args]
+    _ensure_sumo_home()
+    done = subprocess.run(args, capture_output=True, text=True, check=False)
+    if done.returncode != 0:
+        raise SimulationError(f"{config.path}: sumo failed ({done.stderr.strip().splitlines()[-1] if done.stderr.strip() else done.returncode})")
+    text = done.stdout + done.stderr
+    ups = re.search(r"UPS:\s*([0-9.]+)", text)
+    duration = re.search(r"Duration:\s*([0-9.]+)\s*s", text)
+    collisions = re.search(r"Collisions:\s*(\d+)", text)
+    teleports = re.search(r"Teleports:\s*(\d+)", text)
+    emergency = sum(1 for line in log.read_text(errors="replace").splitlines() if _EMERGENCY_BRAKING.search(line)) if log.is_file() else 0
+    return {
+        "ups": float(ups.group(1)) if ups else float("nan"),
+        "seconds": float(duration.group(1)) if duration else float("nan"),
+        "collisions": int(collisions.group(1)) if collisions else 0,
+        "teleports": int(teleports.group(1)) if teleports else 0,
+        "emergency_braking_warnings": emergency,
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# Scenarios built from SUMO's own tools (demos, benchmarks, tests)
+# --------------------------------------------------------------------------------------------
+
+#: SUMO's IDM for the built scenarios' cars (the all-IDM reference): a, b, T, s0 as SUMO's
+#: defaults for passenger cars, no speed spread so both sides of a comparison meet the same demand.
+_CAR_VTYPE = ('<vType id="car" carFollowModel="IDM" accel="2.6" decel="4.5" emergencyDecel="9" tau="1.0" minGap="2.5" '
+              'length="5" delta="4" speedFactor="{factor}" speedDev="{dev}"/>')
+
+
+def _sumocfg(path: Path, *, net: str, routes: str, step_length: float, end: float | None, outputs: dict[str, str], extra: str = "") -> Path:
+    out = "".join(f'        <{k} value={quoteattr(v)}/>\n' for k, v in outputs.items())
+    path.write_text(
+        '<?xml version="1.0" encoding="UTF-8"?>\n<configuration>\n'
+        f'    <input>\n        <net-file value="{net}"/>\n        <route-files value="{routes}"/>\n    </input>\n'
+        f'    <time>\n        <step-length value="{step_length:g}"/>\n'
+        + (f'        <end value="{end:g}"/>\n' if end is not None else "")
+        + '    </time>\n'
+        '    <processing>\n        <collision.action value="warn"/>\n        <time-to-teleport value="300"/>\n' + extra + '    </processing>\n'
+        + (f'    <output>\n{out}    </output>\n' if out else "")
+        + '    <report>\n        <no-step-log value="true"/>\n    </report>\n</configuration>\n'
+    )
+    return path
+
+
+def _run_tool(args: list[str], what: str) -> None:
+    import subprocess
+
+    done = subprocess.run(args, capture_output=True, text=True, check=False)
+    if done.returncode != 0:
+        raise SimulationError(f"{what} failed: {(done.stderr or done.stdout).strip().splitlines()[-1:]}")
+
+
+def build_city_grid(folder: str | os.PathLike, *, blocks: int = 3, block_length: float = 200.0, lanes: int = 1,
+                    speed: float = 13.89, trips_until: float = 300.0, period: float = 2.0, seed: int = 0,
+                    step_length: float = 0.1, outputs: dict[str, str] | None = None) -> Path:
+    """A city grid with traffic lights at every inner junction (SUMO's ``netgenerate``) and random
+    car trips (``randomTrips.py``, one every ``period`` s until ``trips_until``), all of vType
+    ``car`` (SUMO's IDM; duarouter copies the vType into the routes file). Returns the
+    ``.sumocfg``; it runs until the last trip arrives."""
+    import sys
+
+    import sumo
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    _run_tool([sumo_binary("netgenerate"), "--grid", "--grid.number", str(blocks + 1), "--grid.length", f"{block_length:g}",
+               "--default.lanenumber", str(lanes), "--default.speed", f"{speed:g}", "--tls.guess", "true",
+               "--no-turnarounds", "true", "--seed", str(seed), "-o", str(folder / "grid.net.xml")], "netgenerate")
+    (folder / "car.add.xml").write_text(f"<additional>\n    {_CAR_VTYPE.format(factor=1.0, dev=0.1)}\n</additional>\n")
+    tools = Path(sumo.SUMO_HOME) / "tools"
+    _run_tool([sys.executable, str(tools / "randomTrips.py"), "-n", str(folder / "grid.net.xml"), "-o", str(folder / "grid.trips.xml"),
+               "-r", str(folder / "grid.rou.xml"), "--additional-files", str(folder / "car.add.xml"), "--trip-attributes", 'type="car"',
+               "-e", f"{trips_until:g}", "-p", f"{period:g}", "--seed", str(seed), "--min-distance", f"{2 * block_length:g}",
+               "--validate", "--fringe-factor", "5"], "randomTrips.py")
+    return _sumocfg(folder / "city_grid.sumocfg", net="grid.net.xml", routes="grid.rou.xml", step_length=step_length,
+                    end=None, outputs={"tripinfo-output": "tripinfo.xml", **(outputs or {})})
+
+
+def build_highway(folder: str | os.PathLike, *, vehicles: int, length: float = 10_000.0, lanes: int = 3, speed: float = 33.33,
+                  depart_speed: float = 20.0, duration: float = 60.0, seed: int = 0, step_length: float = 0.1) -> Path:
+    """A straight highway (``netconvert``) with ``vehicles`` cars of vType ``car`` (SUMO's IDM)
+    spread along it at t = 0, and an inflow at its start that replaces those that leave, so about
+    ``vehicles`` are on the road for ``duration`` s. Returns the ``.sumocfg``."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "highway.nod.xml").write_text(f'<nodes>\n    <node id="start" x="0" y="0"/>\n    <node id="end" x="{length:g}" y="0"/>\n</nodes>\n')
+    (folder / "highway.edg.xml").write_text(f'<edges>\n    <edge id="highway" from="start" to="end" numLanes="{lanes}" speed="{speed:g}"/>\n</edges>\n')
+    _run_tool([sumo_binary("netconvert"), "-n", str(folder / "highway.nod.xml"), "-e", str(folder / "highway.edg.xml"),
+               "-o", str(folder / "highway.net.xml"), "--no-turnarounds", "true"], "netconvert")
+    rng = np.random.default_rng(seed)
+    per_lane = int(np.ceil(vehicles / lanes))
+    spacing = (length - 100.0) / per_lane
+    lines = ['<routes>\n', f'    {_CAR_VTYPE.format(factor=1.0, dev=0.0)}\n', '    <route id="r" edges="highway"/>\n']
+    placed = []
+    for k in range(vehicles):
+        lane, slot = k % lanes, k // lanes
+        pos = length - 50.0 - slot * spacing - rng.uniform(0.0, 0.2 * spacing)
+        placed.append((pos, lane))
+    for k, (pos, lane) in enumerate(placed):
+        lines.append(f'    <vehicle id="v{k}" type="car" route="r" depart="0" departPos="{pos:.2f}" departLane="{lane}" departSpeed="max"/>\n')
+    # Vehicles leave the end at about lanes × density × speed; the same inflow enters at the start.
+    inflow = lanes * (per_lane / length) * depart_speed * 3600.0
+    lines.append(f'    <flow id="in" type="car" route="r" begin="0" end="{duration:g}" vehsPerHour="{inflow:.0f}" departLane="random" departSpeed="max"/>\n')
+    lines.append('</routes>\n')
+    (folder / "highway.rou.xml").write_text("".join(lines))
+    return _sumocfg(folder / "highway.sumocfg", net="highway.net.xml", routes="highway.rou.xml", step_length=step_length,
+                    end=duration, outputs={}, extra='        <max-depart-delay value="5"/>\n')
