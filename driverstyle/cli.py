@@ -527,14 +527,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("scenario", help="a .sumocfg file, or a built-in scenario name")
     p.add_argument("--model", required=True, help="model.pt from train")
     p.add_argument("--out", required=True, help="output folder (run.json, trajectories.parquet, SUMO's outputs)")
-    p.add_argument("--share", type=float, default=None, help="share of departing vehicles driven by learned drivers, in [0, 1] (default: 1)")
+    p.add_argument("--share", type=_in(FRACTION), default=None, help="share of departing vehicles driven by learned drivers, in [0, 1] (default: 1)")
     p.add_argument("--drivers", default=None, help="all | style:NAME | ID,ID,... (default: all of the model's drivers, uniformly)")
     p.add_argument("--assign", default=None, help="assignment TOML ([default], [vtype.NAME] rules) instead of --share/--drivers")
     p.add_argument("--record", choices=("learned", "all", "none"), default="learned", help="vehicles written to trajectories.parquet (default: learned)")
-    p.add_argument("--record-every", type=int, default=1, help="write every Nth step (decimation; default: 1)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the assignment and of SUMO (default: 0)")
-    p.add_argument("--end", type=float, default=None, help="stop at this simulation time, s (default: the config's end)")
-    p.add_argument("--reference-speed", type=float, default=30.0,
+    p.add_argument("--record-every", type=_in(COUNT), default=1, help="write every Nth step (decimation; default: 1)")
+    p.add_argument("--seed", type=_in(SEED), default=0, help="seed of the assignment and of SUMO (default: 0)")
+    p.add_argument("--end", type=_in(POSITIVE), default=None, help="stop at this simulation time, s (default: the config's end)")
+    p.add_argument("--reference-speed", type=_in(POSITIVE), default=30.0,
                    help="speed limit of the road the model learned on, m/s (default: 30): slower lanes scale the policy's inputs (see README)")
     p.add_argument("--safety", choices=("sumo", "none"), default="sumo",
                    help="sumo: SUMO's safe speed caps the policy (lights, right of way, collisions); "

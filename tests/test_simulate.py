@@ -162,7 +162,10 @@ def test_a_builtin_scenario_by_name(world, tmp_path):
 
 
 def bad(argv, capsys):
-    code = main(["simulate", *map(str, argv)])
+    try:
+        code = main(["simulate", *map(str, argv)])
+    except SystemExit as exc:  # a flag out of its range is refused as argparse reads it
+        code = exc.code
     err = capsys.readouterr().err.strip().splitlines()
     return code, err
 
