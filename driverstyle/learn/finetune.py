@@ -291,7 +291,6 @@ def finetune_replay(model: StyleBCModel, table: pd.DataFrame, *, config: Finetun
     tune_target = config.tune_target or not styled
     if styled:
         window_rows = _driver_rows(model, [segments[i].driver_id for i in which])
-        window_weights = torch.as_tensor(model.driver_weights[[model.driver_index(segments[i].driver_id) for i in which]], dtype=torch.float32)
     anchor = _Anchor.from_table(model, table, (lambda ids: _driver_rows(model, ids)) if styled else None)
     beta = model.config.nll_beta
 
@@ -299,7 +298,9 @@ def finetune_replay(model: StyleBCModel, table: pd.DataFrame, *, config: Finetun
         return torch.randint(len(anchor.obs), (min(config.nll_batch, len(anchor.obs)),), generator=generator)
 
     def style_loss(generator: torch.Generator) -> torch.Tensor:
-        speed, gap = unroll(tuned, net.style_table(window_rows), batch, weights=window_weights)
+        # Each driver's own style policy (weight 1): the shrinkage towards the population is
+        # applied when the model drives, as it was validated.
+        speed, gap = unroll(tuned, net.style_table(window_rows), batch)
         loss = replay_loss(*replay_row_errors(speed, gap, batch), batch, config)
         if config.nll_weight > 0:
             idx = nll_batch(generator)

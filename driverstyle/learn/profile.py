@@ -96,7 +96,7 @@ def profile(model: StyleBCModel, table: pd.DataFrame, *, config: ProfileConfig |
         # Every new driver counts alike, whatever its number of rows.
         loss = (torch.zeros(len(new)).index_add(0, who, nll) / counts).mean()
         if closed and own:
-            speed, gap = unroll(model, vectors[window_driver], batch, weights=weights[window_driver])
+            speed, gap = unroll(model, vectors[window_driver], batch)  # the driver's own policy, as in fine-tuning
             loss = ft.nll_weight * loss + replay_loss(*replay_row_errors(speed, gap, batch), batch, ft)
         return loss
 

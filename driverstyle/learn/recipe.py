@@ -6,7 +6,7 @@ are noisy and react with delay, and a policy that only fits one-step acceleratio
 drives: for them the observation carries :data:`REAL_HISTORY` previous rows (1 s at 0.1 s), the
 policy is then fine-tuned in closed loop by the differentiable leader replay of
 :mod:`driverstyle.learn.finetune` (the population policy too, which drives drivers the model does
-not know), and each driver's action shrinks towards the population's by its amount of data. These settings were chosen on a validation split of the shared NGSIM I-80 file (first
+not know), and each driver's action shrinks towards the population's by its amount of data. These settings were chosen on a validation split of the NGSIM I-80 file in data/ (first
 70 % of each pair's first 70 % to train, the rest of the first 70 % to validate), never on its
 test part.
 """
