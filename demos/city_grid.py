@@ -26,7 +26,7 @@ from driverstyle.learn.train import train
 from driverstyle.sim.network import build_city_grid
 from driverstyle.simulate import assignment_from_flags, simulate
 
-SHARED = Path(__file__).resolve().parents[2] / "shared/data/ngsim_i80_0400_0415_pairs.parquet"
+NGSIM = Path(__file__).resolve().parents[1] / "data/ngsim_i80_0400_0415_pairs.parquet"  # shipped in the repository
 I80_LIMIT = 29.06  # m/s, 65 mph: the road the NGSIM drivers drove (the speed-limit transfer's reference)
 BUILTIN_LIMIT = 30.0  # m/s, the built-in car_following highway
 
@@ -60,7 +60,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--model", type=Path, default=None, help="a model.pt to use instead of learning one")
-    ap.add_argument("--ngsim", type=Path, default=SHARED, help="NGSIM extract the profiles are learned from")
+    ap.add_argument("--ngsim", type=Path, default=NGSIM, help="NGSIM extract the profiles are learned from")
     ap.add_argument("--share", type=float, default=1 / 3, help="share of the cars driven by learned profiles")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--tiny", action="store_true", help="built-in styles, a 2×2-block grid and 60 s of trips")
