@@ -175,7 +175,7 @@ def unroll(model: StyleBCModel, vectors: torch.Tensor | None, batch: ReplayBatch
     return torch.stack(speeds, dim=1), torch.stack(gaps, dim=1)
 
 
-def _windows(segments: list[Segment], *, window: float, stride: float, min_window: float) -> tuple[list, np.ndarray]:
+def replay_windows(segments: list[Segment], *, window: float, stride: float, min_window: float) -> tuple[list, np.ndarray]:
     """Windows of ``window`` s starting every ``stride`` s in every segment (the remainder of a
     segment when it is at least ``min_window`` s long); and the segment of each window."""
     arrays, which = [], []
@@ -282,7 +282,7 @@ def finetune_replay(model: StyleBCModel, table: pd.DataFrame, *, config: Finetun
     segments = [s for s in replay_segments(table) if abs(s.dt - model.dt) < 1e-9]
     if not segments:
         raise DriverstyleError(f"no stretch of the table follows one leader for 5 s or more at dt = {model.dt} s: nothing to fine-tune on")
-    arrays, which = _windows(segments, window=config.window, stride=config.stride, min_window=config.min_window)
+    arrays, which = replay_windows(segments, window=config.window, stride=config.stride, min_window=config.min_window)
     batch = ReplayBatch.from_arrays(arrays)
 
     net = copy.deepcopy(model.net)

@@ -19,10 +19,10 @@ import pandas as pd
 import torch
 from torch import nn
 
-from driverstyle.learn.finetune import FinetuneConfig, ReplayBatch, _windows, optimise, replay_loss, replay_row_errors, unroll
+from driverstyle.learn.finetune import FinetuneConfig, ReplayBatch, replay_windows, optimise, replay_loss, replay_row_errors, unroll
 from driverstyle.learn.model import StyleBCModel, beta_nll
 from driverstyle.learn.observation import features_from_table
-from driverstyle.learn.train import _driver_styles, driver_weights
+from driverstyle.learn.train import driver_styles_of, driver_weights
 from driverstyle.segments import replay_segments
 from driverstyle.types import DriverstyleError
 
@@ -81,7 +81,7 @@ def profile(model: StyleBCModel, table: pd.DataFrame, *, config: ProfileConfig |
     own = [s for s in segments if s.driver_id in position]
     if closed and own:
         ft = FinetuneConfig(**{k: v for k, v in model.finetune_config.items() if k in FinetuneConfig.__dataclass_fields__})
-        arrays, which = _windows(own, window=ft.window, stride=ft.stride, min_window=ft.min_window)
+        arrays, which = replay_windows(own, window=ft.window, stride=ft.stride, min_window=ft.min_window)
         batch = ReplayBatch.from_arrays(arrays)
         window_driver = torch.as_tensor([position[own[i].driver_id] for i in which])
     weights = torch.as_tensor(driver_weights(np.array([len(table[table["driver_id"].astype(str) == d]) for d in new]), model.config), dtype=torch.float32)
@@ -113,7 +113,7 @@ def profile(model: StyleBCModel, table: pd.DataFrame, *, config: ProfileConfig |
     old = grown.style_table.weight.detach()
     grown.style_table = nn.Embedding(len(old) + len(new), old.shape[1])
     grown.style_table.weight.data.copy_(torch.cat([old, vectors.detach()]))
-    styles = _driver_styles(table, new)
+    styles = driver_styles_of(table, new)
     profiled = replace(
         model,
         net=grown,

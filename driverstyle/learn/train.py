@@ -286,7 +286,7 @@ def train(table: pd.DataFrame, *, algo: str = "stylebc", n_styles: int | None = 
         net=net,
         driver_ids=data.driver_ids,
         driver_rows=_driver_rows(data, episode_rows, n_styles) if unsupervised else np.arange(len(data.driver_ids), dtype=np.int64),
-        driver_styles=_driver_styles(table, data.driver_ids),
+        driver_styles=driver_styles_of(table, data.driver_ids),
         dt=_time_step(table),
         idm_params=_idm_params(table),
         episode_rows={(d, e): int(r) for d, e, r in zip(data.episode_keys["driver_id"], data.episode_keys["episode_id"], episode_rows)} if unsupervised else {},
@@ -351,7 +351,7 @@ def _driver_rows(data: TrainingData, episode_rows: np.ndarray, n_styles: int) ->
     return votes.argmax(axis=1).astype(np.int64)
 
 
-def _driver_styles(table: pd.DataFrame, driver_ids: list[str]) -> dict[str, str | None]:
+def driver_styles_of(table: pd.DataFrame, driver_ids: list[str]) -> dict[str, str | None]:
     """Majority ``style`` per driver (ties: alphabetical), None where unknown."""
     styles = dict.fromkeys(driver_ids)
     if "style" in table.columns:
