@@ -1,5 +1,7 @@
 """One scoring rule for every leader replay: all rows after the given first, a crash never helps."""
 
+from dataclasses import replace
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -81,6 +83,15 @@ def test_torch_and_sumo_replays_give_one_score_for_a_policy():
     sumo = leader_replay(table, model=model, progress=False)
     assert sumo.groupby("segment")["collision"].any().to_dict() == {"crash@0": True, f"{driver}-ep@0": False}
     spacing, _ = replay_errors(model, table)
+    _same_scores(sumo, spacing, driver)
+    # A driver shrunk towards the population policy is replayed alike in torch and in SUMO.
+    shrunk = replace(model, driver_weights=np.full(len(model.driver_ids), 0.5))
+    shrunk_spacing, _ = replay_errors(shrunk, table)
+    assert not np.allclose(shrunk_spacing.to_numpy(), spacing.to_numpy())  # the weight does act
+    _same_scores(leader_replay(table, model=shrunk, progress=False), shrunk_spacing, driver)
+
+
+def _same_scores(sumo, spacing, driver):
     for episode, rows in sumo.assign(episode_id=sumo["segment"].str.split("@").str[0]).groupby("episode_id"):
         expected = replay_metrics(rows).loc[driver, "spacing_rmse"]
         assert spacing.loc[(driver, episode), driver] == pytest.approx(expected, rel=1e-3, abs=1e-2)

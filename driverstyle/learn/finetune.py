@@ -150,8 +150,8 @@ def unroll(model: StyleBCModel, vectors: torch.Tensor | None, batch: ReplayBatch
         raise DriverstyleError(f"a replay with style vectors needs a Style BC model (this one is {model.algo})")
     dt = model.dt if dt is None else dt
     history = int(config.history)
-    ones = torch.ones(batch.speed.shape[0])
-    weights = ones if weights is None else weights
+    # Blend only where some row moves towards the target policy (decided once, not per step).
+    blend = vectors is not None and weights is not None and not bool((weights == 1).all())
     speed, gap = batch.speed[:, 0], batch.gap[:, 0]
     past = [_features(speed, gap, batch.leader_speed[:, 0])] * (history + 1)
     speeds, gaps = [speed], [gap]
@@ -161,8 +161,9 @@ def unroll(model: StyleBCModel, vectors: torch.Tensor | None, batch: ReplayBatch
             mean, _ = net.target(x)
         else:
             mean, _ = net.style(x, vectors)
-            if not bool((weights == 1).all()):
-                mean = net.target(x)[0] + weights * (mean - net.target(x)[0])
+            if blend:
+                target, _ = net.target(x)
+                mean = target + weights * (mean - target)
         accel = mean * net.act_std + net.act_mean
         if config.safety:
             bound = safe_accel(speed, gap, batch.leader_speed[:, k], dt=dt, decel=config.safe_decel, reaction=config.safe_reaction)
@@ -377,6 +378,7 @@ def replay_errors(model: StyleBCModel, table: pd.DataFrame, *, chunk: int = 8192
     seg_episode = np.array([position[(s.driver_id, s.episode_id)] for s in segments])
     batch = ReplayBatch.from_arrays([(s.speed, s.gap, s.leader_speed) for s in segments])
     vectors = model.net.style_table.weight.detach()[torch.as_tensor(model.driver_rows)]
+    weights = torch.as_tensor(model.driver_weights, dtype=torch.float32)
     n_seg = len(segments)
     sums = np.zeros((2, n_seg, n_drivers))
     counts = batch.mask.sum(dim=1).numpy()
@@ -388,7 +390,9 @@ def replay_errors(model: StyleBCModel, table: pd.DataFrame, *, chunk: int = 8192
             for lo in range(0, len(pairs), chunk):
                 part = pairs[lo : lo + chunk]
                 sub = batch.take(torch.as_tensor(part[:, 0]))
-                v, g = unroll(model, vectors[torch.as_tensor(part[:, 1])], sub)
+                # Each candidate driver as the model drives it (its shrinkage weight included), so
+                # these errors are those SUMO's leader replay gives for that driver.
+                v, g = unroll(model, vectors[torch.as_tensor(part[:, 1])], sub, weights=weights[torch.as_tensor(part[:, 1])])
                 spacing_sq, speed_sq = replay_row_errors(v, g, sub)
                 sums[0, part[:, 0], part[:, 1]] = spacing_sq.sum(dim=1).numpy()
                 sums[1, part[:, 0], part[:, 1]] = speed_sq.sum(dim=1).numpy()

@@ -84,7 +84,7 @@ def profile(model: StyleBCModel, table: pd.DataFrame, *, config: ProfileConfig |
         arrays, which = replay_windows(own, window=ft.window, stride=ft.stride, min_window=ft.min_window)
         batch = ReplayBatch.from_arrays(arrays)
         window_driver = torch.as_tensor([position[own[i].driver_id] for i in which])
-    weights = torch.as_tensor(driver_weights(np.array([len(table[table["driver_id"].astype(str) == d]) for d in new]), model.config), dtype=torch.float32)
+    weights = driver_weights(table["driver_id"].astype(str).value_counts().reindex(new).to_numpy(), model.config)
 
     vectors = nn.Parameter(torch.as_tensor(model.style_vectors.mean(axis=0)).repeat(len(new), 1).clone())
     with torch.no_grad():
@@ -120,6 +120,6 @@ def profile(model: StyleBCModel, table: pd.DataFrame, *, config: ProfileConfig |
         driver_ids=[*model.driver_ids, *new],
         driver_rows=np.r_[model.driver_rows, np.arange(len(old), len(old) + len(new))].astype(np.int64),
         driver_styles={**model.driver_styles, **styles},
-        driver_weights=np.r_[model.driver_weights, weights.numpy().astype(np.float64)],
+        driver_weights=np.r_[model.driver_weights, weights],
     )
     return ProfileResult(profiled, new, skipped)
