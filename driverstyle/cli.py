@@ -103,6 +103,13 @@ def _cmd_stats(args) -> int:
     return 0
 
 
+def _with_warmup(config):
+    """Eq. 6 warm-up epochs only matter with --styles; keep them below a short --epochs."""
+    from dataclasses import replace
+
+    return replace(config, warmup_epochs=max(0, min(config.warmup_epochs, config.epochs - 1)))
+
+
 def _cmd_train(args) -> int:
     from dataclasses import replace
 
@@ -116,12 +123,11 @@ def _cmd_train(args) -> int:
     if not out.parent.is_dir():
         raise _bad_path(out)
     table = read_table(args.table)
-    overrides = {k: getattr(args, k) for k in ("style_dim", "k", "lr", "style_lr", "epochs", "batch_size", "seed")}
-    overrides["shared_sizes"] = tuple(args.shared_sizes)
-    overrides["policy_sizes"] = tuple(args.policy_sizes)
-    # Eq. 6 warm-up epochs only matter with --styles; keep them below a short --epochs.
-    overrides["warmup_epochs"] = max(0, min(TrainConfig().warmup_epochs, args.epochs - 1))
-    config = replace(TrainConfig(), **overrides)
+    # Flags left unset take the defaults for this table (driverstyle.learn.recipe.default_config).
+    given = {k: getattr(args, k) for k in ("style_dim", "k", "lr", "style_lr", "epochs", "batch_size", "seed", "prior")}
+    given = {k: v for k, v in given.items() if v is not None}
+    given["shared_sizes"] = tuple(args.shared_sizes)
+    given["policy_sizes"] = tuple(args.policy_sizes)
     adversarial_algo = args.algo in ADVERSARIAL_ALGOS
     if args.styles is not None and args.algo not in STYLED_ALGOS:
         raise DriverstyleError(f"--styles N goes with --algo stylebc (N style vectors) or infogail (N latent codes), not {args.algo}")
@@ -131,6 +137,8 @@ def _cmd_train(args) -> int:
         raise DriverstyleError(f"--env-steps and --scenario set the simulator that gail and infogail learn in; {args.algo} learns from the table alone")
     if adversarial_algo:
         from driverstyle.envs import CarFollowingEnv
+
+        config = _with_warmup(replace(TrainConfig(), **given))
         from driverstyle.learn.gail import AdversarialConfig, train_adversarial
 
         adversarial = {"seed": args.seed}
@@ -150,11 +158,12 @@ def _cmd_train(args) -> int:
         codes = f"{model.n_styles} latent codes, " if model.uses_styles else ""
         print(f"wrote {out}: {model.algo}, {len(model.driver_ids)} drivers, {codes}{result.env_steps} environment steps in {result.seconds:.0f} s")
         return 0
-    from driverstyle.learn.finetune import FinetuneConfig
-    from driverstyle.learn.recipe import is_real, learn
+    from driverstyle.learn.recipe import default_config, default_finetune_config, is_real, learn
 
+    config = _with_warmup(default_config(table, algo=args.algo, n_styles=args.styles, **given))
+    finetune_config = default_finetune_config(table, config, **({} if args.finetune_steps is None else {"steps": args.finetune_steps}))
     model = learn(table, algo=args.algo, n_styles=args.styles, config=config, history=args.history, finetune=args.finetune_replay,
-                  finetune_config=FinetuneConfig(steps=args.finetune_steps, seed=args.seed), progress=not args.quiet)
+                  finetune_config=finetune_config, progress=not args.quiet)
     save(model, out)
     kind = "real drivers" if is_real(table) else "simulated drivers"
     tuned = f", fine-tuned by leader replay ({model.finetune_config['steps']} steps)" if model.finetune_config else ""
@@ -387,7 +396,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print a JSON list, one object per group")
     p.set_defaults(func=_cmd_stats)
 
-    from driverstyle.learn.model import ALGOS, TrainConfig
+    from driverstyle.learn.model import ALGOS, PRIORS, TrainConfig
 
     defaults = TrainConfig()
     p = sub.add_parser("train", help="learn Style BC (one embedding per driver) or plain BC from a table")
@@ -404,8 +413,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--finetune-replay", action=argparse.BooleanOptionalAction, default=None,
                    help="stylebc, bc: then fine-tune the policy in closed loop by a differentiable leader replay of the "
                         "table (default: on for real drivers, i.e. a source other than sumo or highway-env)")
-    p.add_argument("--finetune-steps", type=_in(COUNT), default=40, help="optimiser steps of --finetune-replay")
-    p.add_argument("--style-dim", type=_in(COUNT), default=defaults.style_dim, help="d, length of a style vector")
+    p.add_argument("--finetune-steps", type=_in(COUNT), default=None,
+                   help="optimiser steps of --finetune-replay (default: 60 with the idm prior, 40 otherwise)")
+    p.add_argument("--prior", choices=PRIORS, default=None,
+                   help="policy: none (the paper's network) or idm (IDM plus a bounded learned residual, a style vector "
+                        "is the driver's IDM parameters); default: idm for real drivers with stylebc or bc, none otherwise")
+    p.add_argument("--style-dim", type=_in(COUNT), default=None,
+                   help=f"d, length of a style vector (default: {defaults.style_dim}; 5 with the idm prior)")
     p.add_argument("--shared-sizes", type=_in(COUNT), nargs="+", default=list(defaults.shared_sizes), metavar="W",
                    help="widths of the shared layers θ")
     p.add_argument("--policy-sizes", type=_in(COUNT), nargs="+", default=list(defaults.policy_sizes), metavar="W",
@@ -413,7 +427,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--k", type=_in(FRACTION), default=defaults.k, help="Eq. 5 soft update: θ_style ← k·θ_style + (1−k)·θ_target")
     p.add_argument("--lr", type=_in(POSITIVE), default=defaults.lr, help="learning rate of the networks")
     p.add_argument("--style-lr", type=_in(POSITIVE), default=defaults.style_lr, help="learning rate of the style vectors")
-    p.add_argument("--epochs", type=_in(COUNT), default=defaults.epochs, help="passes over the table")
+    p.add_argument("--epochs", type=_in(COUNT), default=None,
+                   help=f"passes over the table (default: {defaults.epochs}; 5 with the idm prior, before the closed loop)")
     p.add_argument("--batch-size", type=_in(COUNT), default=defaults.batch_size, help="rows per minibatch")
     p.add_argument("--history", type=_in(COUNT_OR_ZERO), default=None,
                    help="previous rows in the observation (default: 10 for real drivers, 0 for simulated ones)")

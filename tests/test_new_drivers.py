@@ -11,7 +11,7 @@ from driverstyle.generate import generate
 from driverstyle.learn.finetune import FinetuneConfig
 from driverstyle.learn.model import TrainConfig, load, save
 from driverstyle.learn.profile import profile
-from driverstyle.learn.recipe import REAL_HISTORY, is_real, learn
+from driverstyle.learn.recipe import REAL_HISTORY, default_config, default_finetune_config, is_real, learn
 from driverstyle.learn.train import train
 from driverstyle.replay import leader_replay, replay_metrics
 from driverstyle.table import write_table
@@ -106,7 +106,15 @@ def test_the_safety_cap_keeps_a_follower_off_a_braking_leader(known):
 def test_real_tables_learn_with_history_and_closed_loop_by_default(known):
     real = known.assign(source="ngsim")
     assert is_real(real) and not is_real(known)
-    model = learn(real, config=TrainConfig(**SMALL), finetune_config=FinetuneConfig(steps=2), progress=False)
+    small = {k: v for k, v in SMALL.items() if k != "style_dim"}
+    config = default_config(real, **small)
+    # Real drivers: the physics-informed policy (its style vector the 5 IDM log-ratios), history,
+    # and the closed loop with θ_style; the given fields win; simulated tables keep the paper's.
+    assert (config.prior, config.style_dim, config.history, config.epochs) == ("idm", 5, REAL_HISTORY, SMALL["epochs"])
+    assert default_config(real, algo="stylebc", n_styles=2).prior == "none"
+    assert default_config(known).prior == "none" and default_config(known).history == 0
+    assert default_finetune_config(real, config).train_shared and not default_finetune_config(known, default_config(known)).train_shared
+    model = learn(real, config=config, finetune_config=FinetuneConfig(steps=2), progress=False)
     assert model.config.history == REAL_HISTORY and model.finetune_config is not None
     assert learn(known, config=TrainConfig(**SMALL), progress=False).finetune_config is None
     with pytest.raises(DriverstyleError, match="safe_decel"):

@@ -59,10 +59,12 @@ class FinetuneConfig:
     target_lr: float = 3e-4
     style_lr: float = 1e-2  # Adam learning rate of the style vectors C
     train_shared: bool = False  # also fine-tune θ_style (otherwise only ω_style and C move)
-    # Also fine-tune the style vectors C. Off by default: the closed-loop error then corrects the
-    # policy layers shared by all drivers and C stays as Style BC learned it (Eq. 6, identify),
-    # and on a held-out time split of NGSIM I-80 (3 seeds) freezing C generalised as well or better.
-    tune_styles: bool = False
+    # Also fine-tune the style vectors C; None: exactly when the policy has the "idm" prior. For
+    # the paper's policy off: the closed-loop error then corrects the policy layers shared by all
+    # drivers and C stays as Style BC learned it (Eq. 6, identify), and on a held-out time split
+    # of NGSIM I-80 (3 seeds) freezing C generalised as well or better. With the prior, c holds
+    # the driver's IDM parameters, and fitting them in closed loop is per-driver calibration.
+    tune_styles: bool | None = None
     # Also fine-tune ω_target, the population policy that drives drivers the model does not know,
     # by the same closed-loop objective on every stretch (BC models always are).
     tune_target: bool = True
@@ -324,12 +326,12 @@ def finetune_replay(model: StyleBCModel, table: pd.DataFrame, *, config: Finetun
     # policy's large closed-loop gradients starve the other's (measured on the validation split).
     stages = []
     if styled:
-        groups = [{"params": list(net.style.policy.parameters()) + (list(net.style.shared.parameters()) if config.train_shared else []), "lr": config.lr}]
-        if config.tune_styles:
+        groups = [{"params": net.style.omega() + (list(net.style.shared.parameters()) if config.train_shared else []), "lr": config.lr}]
+        if config.tune_styles or (config.tune_styles is None and model.config.prior != "none"):
             groups.append({"params": list(net.style_table.parameters()), "lr": config.style_lr})
         stages.append(("fine-tune style policy", groups, style_loss))
     if tune_target:
-        stages.append(("fine-tune population policy", [{"params": list(net.target.policy.parameters()), "lr": config.target_lr}], target_loss))
+        stages.append(("fine-tune population policy", [{"params": net.target.omega(), "lr": config.target_lr}], target_loss))
 
     def after(step: int) -> None:
         if on_step is not None:

@@ -168,6 +168,8 @@ def train_adversarial(
     adv = adversarial if adversarial is not None else AdversarialConfig()
     if config.history:
         raise DriverstyleError(f"{algo} learns from the environment's observation, the current row only: use history 0 (got {config.history})")
+    if config.prior != "none":
+        raise DriverstyleError(f"{algo} trains the paper's policy network: use prior 'none' (got {config.prior!r})")
     started = time.perf_counter()
     scenario = env.unwrapped.scenario
     dt = _time_step(table)

@@ -34,6 +34,14 @@ ALGOS: tuple[str, ...] = TABLE_ALGOS + ADVERSARIAL_ALGOS
 #: Algorithms whose policy takes a style vector (InfoGAIL's latent codes play the role of styles).
 STYLED_ALGOS: tuple[str, ...] = ("stylebc", "infogail")
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
+#: Policy priors: "none" (the paper's network) or "idm" (IDM plus a bounded learned residual).
+PRIORS: tuple[str, ...] = ("none", "idm")
+#: Initial IDM parameters of the "idm" prior, Treiber & Kesting's highway values (learned from
+#: there): desired speed v0 33.3 m/s, time headway T 1.5 s, jam gap s0 2 m, maximum accel a
+#: 1 m/s², comfortable decel b 1.5 m/s² (acceleration exponent δ = 4, fixed).
+IDM_PRIOR_INIT: tuple[float, ...] = (33.3, 1.5, 2.0, 1.0, 1.5)
+IDM_PRIOR_DELTA = 4.0
+PRIOR_MIN_GAP = 0.5  # m: the prior's interaction term divides by at least this gap (a closed gap reads 0.5 m)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -70,6 +78,13 @@ class TrainConfig:
     # Shrinkage of a driver's action towards the population policy's, by the amount of data:
     # weight n / (n + shrink_rows) for a driver of n rows (see StyleBCModel.driver_weights); 0: none.
     shrink_rows: int = 0
+    # Physics-informed policy (prior "idm"): the policy's mean acceleration is the IDM's (Treiber,
+    # Hennecke & Helbing 2000) plus a learned residual of at most ``residual_bound``; the style
+    # vector (style_dim 5) is the driver's log-ratios of the IDM parameters to the population's,
+    # each within ±prior_bound, instead of an input of ω_style. "none": the paper's policy.
+    prior: str = "none"
+    residual_bound: float = 3.0  # m/s², the largest acceleration the network adds to the IDM's
+    prior_bound: float = 1.0  # largest |log| ratio of a driver's IDM parameter to the population's
     log_std_min: float = -5.0  # clamp of the policy's log standard deviation, normalised accel units
     log_std_max: float = 2.0
     seed: int = 0  # seeds initialisation, shuffling and the warm-up's probes
@@ -87,6 +102,12 @@ class TrainConfig:
             bad.append(f"lr={self.lr!r} style_lr={self.style_lr!r} style_init_std={self.style_init_std!r}")
         if not (self.safe_decel > 0 and self.safe_reaction > 0 and self.max_decel > 0):
             bad.append(f"safe_decel={self.safe_decel!r} safe_reaction={self.safe_reaction!r} max_decel={self.max_decel!r} (all must be positive)")
+        if self.prior not in PRIORS:
+            bad.append(f"prior={self.prior!r} (choose {' or '.join(PRIORS)})")
+        elif self.prior == "idm" and self.style_dim != len(IDM_PRIOR_INIT):
+            bad.append(f"style_dim={self.style_dim!r} with prior 'idm' (its style vector is the {len(IDM_PRIOR_INIT)} IDM parameters' log-ratios: use style_dim={len(IDM_PRIOR_INIT)})")
+        if not (self.residual_bound > 0 and self.prior_bound > 0):
+            bad.append(f"residual_bound={self.residual_bound!r} prior_bound={self.prior_bound!r} (both must be positive)")
         if not self.log_std_min < self.log_std_max:
             bad.append(f"log_std range [{self.log_std_min}, {self.log_std_max}]")
         if bad:
@@ -122,17 +143,75 @@ def mlp(in_size: int, sizes: tuple[int, ...], *, activate_last: bool) -> nn.Sequ
     return nn.Sequential(*layers)
 
 
-class _GaussianPolicy(nn.Module):
-    """Shared layers θ then policy layers ω with a (mean, log_std) output."""
+def idm_prior_accel(speed, gap, relative_speed, log_params, *, max_decel: float):
+    """The IDM acceleration (m/s², at least −``max_decel``) of the "idm" prior, in numpy or torch.
 
-    def __init__(self, *, n_features: int, extra_inputs: int, config: TrainConfig):
+    ``speed`` m/s, ``gap`` m (GAP_RANGE without a leader: a free road, nearly), ``relative_speed``
+    leader − follower m/s; ``log_params`` (..., 5): log of v0 m/s, T s, s0 m, a m/s², b m/s²."""
+    xp = torch if isinstance(speed, torch.Tensor) else np
+    v0, tau, s0, a, b = (xp.exp(log_params[..., i]) for i in range(5))
+    dynamic = speed * tau - speed * relative_speed / (2.0 * xp.sqrt(a * b))
+    s_star = s0 + xp.maximum(dynamic, 0.0 * dynamic)
+    room = xp.maximum(gap, PRIOR_MIN_GAP + 0.0 * gap)
+    accel = a * (1.0 - (speed / v0) ** IDM_PRIOR_DELTA - (s_star / room) ** 2)
+    return xp.maximum(accel, -max_decel + 0.0 * accel)
+
+
+class IDMPrior(nn.Module):
+    """The "idm" prior: the population's IDM parameters; for a style policy, a style vector c is
+    the driver's log-ratios of them (v0, T, s0, a, b), each bounded by ``prior_bound`` (tanh),
+    so that c = 0 is the population and ``identify`` compares drivers by their IDM. It keeps a copy of the normalisation of the inputs it reads (speed, gap, relative speed) and
+    of the action, so that it works on the networks' normalised units."""
+
+    def __init__(self, *, config: TrainConfig, styled: bool):
+        super().__init__()
+        self.log_params = nn.Parameter(torch.log(torch.tensor(IDM_PRIOR_INIT)))
+        self.styled = styled
+        self.bound, self.max_decel = config.prior_bound, config.max_decel
+        self.register_buffer("obs_mean", torch.zeros(3))
+        self.register_buffer("obs_std", torch.ones(3))
+        self.register_buffer("act_mean", torch.zeros(()))
+        self.register_buffer("act_std", torch.ones(()))
+
+    def driver_log_params(self, c: torch.Tensor | None) -> torch.Tensor:
+        """Log IDM parameters, (5,) for the population or (n, 5) for style vectors ``c``."""
+        if c is None or not self.styled:
+            return self.log_params
+        return self.log_params + self.bound * torch.tanh(c / self.bound)
+
+    def forward(self, x: torch.Tensor, c: torch.Tensor | None) -> torch.Tensor:
+        """The prior's acceleration in normalised units, for normalised observations ``x``."""
+        raw = x[..., :3] * self.obs_std + self.obs_mean  # speed, gap, relative speed of the current row
+        accel = idm_prior_accel(raw[..., 0], raw[..., 1], raw[..., 2], self.driver_log_params(c), max_decel=self.max_decel)
+        return (accel - self.act_mean) / self.act_std
+
+
+def bounded(residual, bound):
+    """``bound``·tanh(residual / bound): about ``residual`` when small, never beyond ±``bound``."""
+    xp = torch if isinstance(residual, torch.Tensor) else np
+    return bound * xp.tanh(residual / bound)
+
+
+class _GaussianPolicy(nn.Module):
+    """Shared layers θ then policy layers ω with a (mean, log_std) output; with the "idm"
+    prior, the mean is the prior's plus ω's output bounded by ``residual_bound``."""
+
+    def __init__(self, *, n_features: int, extra_inputs: int, config: TrainConfig, styled: bool = False):
         super().__init__()
         self.shared = mlp(n_features, config.shared_sizes, activate_last=True)
         self.policy = mlp(config.shared_sizes[-1] + extra_inputs, (*config.policy_sizes, 2), activate_last=False)
         self.log_std_range = (config.log_std_min, config.log_std_max)
+        self.prior = IDMPrior(config=config, styled=styled) if config.prior == "idm" else None
+        self.residual_bound = config.residual_bound  # m/s²
 
-    def head(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def omega(self) -> list[nn.Parameter]:
+        """The policy layers' parameters ω (the prior's included): what the head's optimiser trains."""
+        return list(self.policy.parameters()) + ([] if self.prior is None else list(self.prior.parameters()))
+
+    def head(self, features: torch.Tensor, obs: torch.Tensor | None = None, c: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         mean, log_std = self.policy(features).unbind(-1)
+        if self.prior is not None:
+            mean = bounded(mean, self.residual_bound / self.prior.act_std) + self.prior(obs, c)
         return mean, log_std.clamp(*self.log_std_range)
 
 
@@ -143,20 +222,23 @@ class TargetPolicy(_GaussianPolicy):
         super().__init__(n_features=n_features, extra_inputs=0, config=config)
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return self.head(self.shared(obs))
+        return self.head(self.shared(obs), obs)
 
 
 class StylePolicy(_GaussianPolicy):
-    """π(a|s,c): θ_style → ω_style([shared features, c])."""
+    """π(a|s,c): θ_style → ω_style([shared features, c]); with the "idm" prior, c sets the
+    driver's IDM parameters and ω_style (the residual) sees the shared features only."""
 
     def __init__(self, *, n_features: int, config: TrainConfig):
-        super().__init__(n_features=n_features, extra_inputs=config.style_dim, config=config)
+        super().__init__(n_features=n_features, extra_inputs=config.style_dim if config.prior == "none" else 0, config=config, styled=True)
 
     def forward(self, obs: torch.Tensor, c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return self.styled(self.shared(obs), c)
+        return self.styled(self.shared(obs), c, obs)
 
-    def styled(self, features: torch.Tensor, c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """ω_style on shared features already computed."""
+    def styled(self, features: torch.Tensor, c: torch.Tensor, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """ω_style on shared features already computed (``obs``: the normalised observations they came from)."""
+        if self.prior is not None:
+            return self.head(features, obs, c)
         return self.head(torch.cat([features, c], dim=-1))
 
 
@@ -244,6 +326,12 @@ class StyleBCNet(nn.Module):
             getattr(self, f"{name}_mean").copy_(torch.as_tensor(values.mean(axis=0)))
             # A constant feature (e.g. has_leader on a table without free road) is left as is.
             getattr(self, f"{name}_std").copy_(torch.as_tensor(np.where(std > 1e-6, std, 1.0)))
+        for policy in (self.target, self.style):
+            if policy is not None and policy.prior is not None:
+                policy.prior.obs_mean.copy_(self.obs_mean[:3])
+                policy.prior.obs_std.copy_(self.obs_std[:3])
+                policy.prior.act_mean.copy_(self.act_mean)
+                policy.prior.act_std.copy_(self.act_std)
 
     def normalise_obs(self, obs: torch.Tensor) -> torch.Tensor:
         return (obs - self.obs_mean) / self.obs_std
@@ -268,7 +356,7 @@ def style_errors(style: StylePolicy, vectors: torch.Tensor, obs: torch.Tensor, a
     with torch.no_grad():
         features = style.shared(obs)
         for row, c in enumerate(vectors):  # one pass over the data per style vector
-            mean, log_std = style.styled(features, c.expand(len(features), -1))
+            mean, log_std = style.styled(features, c.expand(len(features), -1), obs)
             error = gaussian_nll(mean, log_std, act) if metric == "nll" else (mean - act) ** 2
             totals[row].index_add_(0, codes, error)
     counts = torch.bincount(codes, minlength=n_episodes)
@@ -592,6 +680,13 @@ class NumpyPolicy:
         self.codes = None if self.style is None else as_np(net.style_table.weight)[rows.numpy()]
         self.obs_mean, self.obs_std = as_np(net.obs_mean), as_np(net.obs_std)
         self.act_mean, self.act_std = float(net.act_mean), float(net.act_std)
+        # The "idm" prior: each policy's log IDM parameters, per vehicle for the style policy.
+        self.prior = None
+        if net.target.prior is not None:
+            with torch.no_grad():
+                style_params = None if self.codes is None else as_np(net.style.prior.driver_log_params(torch.from_numpy(self.codes)))
+            self.prior = {"target": as_np(net.target.prior.log_params), "style": style_params}
+            self.residual_bound, self.max_decel = model.config.residual_bound, model.config.max_decel
         self.model = model
 
     @staticmethod
@@ -600,15 +695,24 @@ class NumpyPolicy:
             x = np.tanh(x) if layer is None else x @ layer[0] + layer[1]
         return x
 
+    def _mean(self, which: str, raw: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """One policy's mean action (m/s², float32) for raw features ``raw``, normalised ``x``."""
+        shared, policy = getattr(self, which)
+        h = self._run(shared, x)
+        if which == "style" and self.prior is None:
+            h = np.concatenate([h, self.codes], axis=1)
+        mean = self._run(policy, h)[:, 0] * self.act_std + self.act_mean
+        if self.prior is None:
+            return mean
+        residual = bounded(mean - self.act_mean, self.residual_bound)
+        return residual + idm_prior_accel(raw[:, 0], raw[:, 1], raw[:, 2], self.prior[which], max_decel=self.max_decel)
+
     def __call__(self, features: np.ndarray) -> np.ndarray:
         """Accelerations (m/s², float64) for ``features`` of the vehicles, in the fixed order."""
-        x = (np.asarray(features, dtype=np.float32) - self.obs_mean) / self.obs_std
-        mean = None
-        if self.style is not None:
-            shared, policy = self.style
-            mean = self._run(policy, np.concatenate([self._run(shared, x), self.codes], axis=1))[:, 0]
+        raw = np.asarray(features, dtype=np.float32)
+        x = (raw - self.obs_mean) / self.obs_std
+        mean = None if self.style is None else self._mean("style", raw, x)
         if self.target is not None:
-            shared, policy = self.target
-            target = self._run(policy, self._run(shared, x))[:, 0]
+            target = self._mean("target", raw, x)
             mean = target if mean is None else target + self.weights[:, 0] * (mean - target)
-        return self.model.cap(features, mean.astype(np.float64) * self.act_std + self.act_mean)
+        return self.model.cap(features, mean.astype(np.float64))

@@ -91,7 +91,7 @@ def profile(model: StyleBCModel, table: pd.DataFrame, *, config: ProfileConfig |
         features = net.style.shared(obs)  # θ_style is frozen: compute the shared features once
 
     def loss_fn() -> torch.Tensor:
-        mean, log_std = net.style.styled(features, vectors[who])
+        mean, log_std = net.style.styled(features, vectors[who], obs)
         nll = beta_nll(mean, log_std, act, model.config.nll_beta)
         # Every new driver counts alike, whatever its number of rows.
         loss = (torch.zeros(len(new)).index_add(0, who, nll) / counts).mean()

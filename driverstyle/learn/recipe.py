@@ -3,12 +3,24 @@
 Simulated demonstrations (``source`` sumo or highway-env: IDM experts, noiseless one-step
 accelerations) learn by Style BC as the paper has it. Real drivers (any other source, or none)
 are noisy and react with delay, and a policy that only fits one-step accelerations drifts when it
-drives: for them the observation carries :data:`REAL_HISTORY` previous rows (1 s at 0.1 s), the
-policy is then fine-tuned in closed loop by the differentiable leader replay of
-:mod:`driverstyle.learn.finetune` (the population policy too, which drives drivers the model does
-not know), and each driver's action shrinks towards the population's by its amount of data. These settings were chosen on a validation split of the NGSIM I-80 file in data/ (first
-70 % of each pair's first 70 % to train, the rest of the first 70 % to validate), never on its
-test part.
+drives. For them (:func:`default_config`, :data:`REAL_FINETUNE`):
+
+- the policy is physics-informed (``prior="idm"``): the IDM's acceleration plus a bounded
+  learned residual, each driver's style vector its IDM parameters' log-ratios to the population's;
+- the observation carries :data:`REAL_HISTORY` previous rows (1 s at 0.1 s);
+- a short one-step stage (:data:`REAL_EPOCHS`) starts the policy, which then learns in closed loop
+  by the differentiable leader replay of :mod:`driverstyle.learn.finetune`: the style policy with
+  its shared layers and the drivers' vectors (per-driver calibration of the IDM part and the
+  residual at once), and the population policy, which drives drivers the model does not know;
+- each driver's action shrinks towards the population's by its amount of data.
+
+These settings were chosen on validation splits of the NGSIM I-80 file in data/ (the first 70 %
+of each pair split again in time: the first 57 % of it to train, the remaining 30 % of the pair
+to validate, the same horizon as the test's; and the first 70 % / rest of it), never on its test
+part. Median spacing RMSE on the first split (2 seeds): Style BC as the paper has it 2.04, 1.95 m
+(its population policy 2.33 m), the physics-informed policy 1.85, 1.88 m (population 2.02,
+1.95 m); per-driver calibrated IDM 2.56 m, one pooled IDM 2.75 m. More one-step epochs (15, 40)
+left it worse (1.98, 2.15 m), as did keeping θ_style fixed in closed loop (2.03 m).
 """
 
 from __future__ import annotations
@@ -18,7 +30,7 @@ from dataclasses import replace
 import pandas as pd
 
 from driverstyle.learn.finetune import FinetuneConfig, finetune_replay
-from driverstyle.learn.model import StyleBCModel, TrainConfig
+from driverstyle.learn.model import IDM_PRIOR_INIT, TABLE_ALGOS, StyleBCModel, TrainConfig
 from driverstyle.learn.train import train
 from driverstyle.segments import replay_segments
 
@@ -30,6 +42,9 @@ REAL_HISTORY = 10  # rows of observation history for real drivers (1 s at 0.1 s)
 # validation split it was as good as none with 15–50 s per driver and better with 14 s (n0 of
 # 0, 50, 100, 200 rows tried, 2 seeds each).
 REAL_SHRINK_ROWS = 100
+REAL_EPOCHS = 5  # one-step epochs before the closed loop, with the idm prior (15 and 40 validated worse)
+#: The closed-loop stage for real drivers with the idm prior: 60 steps, θ_style trained too.
+REAL_FINETUNE = {"steps": 60, "train_shared": True}
 
 
 def is_real(table: pd.DataFrame) -> bool:
@@ -37,6 +52,30 @@ def is_real(table: pd.DataFrame) -> bool:
     if "source" not in table.columns:
         return True
     return bool((~table["source"].astype(str).isin(SIMULATED_SOURCES)).any())
+
+
+def default_config(table: pd.DataFrame, *, algo: str = "stylebc", n_styles: int | None = None, **given) -> TrainConfig:
+    """The training configuration ``train`` uses for ``table``: the module's real-driver settings
+    when the table is real (the physics-informed policy for stylebc and bc with one vector per
+    driver), TrainConfig's defaults otherwise; ``given`` fields (e.g. ``epochs``, ``prior``) win.
+    A given ``prior="idm"`` brings ``style_dim`` 5 with it unless that is given too."""
+    values: dict = {}
+    if is_real(table):
+        values.update(history=REAL_HISTORY, shrink_rows=REAL_SHRINK_ROWS)
+        if algo in TABLE_ALGOS and n_styles is None:
+            values.update(prior="idm", epochs=REAL_EPOCHS)
+    values.update(given)
+    if values.get("prior") == "idm" and "style_dim" not in given:
+        values["style_dim"] = len(IDM_PRIOR_INIT)
+    return TrainConfig(**values)
+
+
+def default_finetune_config(table: pd.DataFrame, config: TrainConfig, **given) -> FinetuneConfig:
+    """The closed-loop stage's configuration: :data:`REAL_FINETUNE` for a physics-informed policy
+    (what it was validated with), FinetuneConfig's defaults otherwise; ``given`` fields win."""
+    values = dict(REAL_FINETUNE) if config.prior == "idm" else {}
+    values.update(seed=config.seed, **given)
+    return FinetuneConfig(**values)
 
 
 def learn(
@@ -50,22 +89,18 @@ def learn(
     finetune_config: FinetuneConfig | None = None,
     progress: bool = True,
 ) -> StyleBCModel:
-    """Train ``algo`` (stylebc or bc) on ``table`` with the defaults above: ``history`` None takes
-    :data:`REAL_HISTORY` for real drivers (``config.history`` otherwise), ``finetune`` None
-    fine-tunes by leader replay exactly when the table is real and has stretches behind a leader
-    (and the model has one vector per driver or none); real drivers' actions shrink towards the
-    population policy by :data:`REAL_SHRINK_ROWS` unless ``config.shrink_rows`` is set."""
-    config = config if config is not None else TrainConfig()
-    real = is_real(table)
-    if history is None:
-        history = REAL_HISTORY if real else config.history
-    config = replace(config, history=history)
-    if real and config.shrink_rows == 0:
-        config = replace(config, shrink_rows=REAL_SHRINK_ROWS)
+    """Train ``algo`` (stylebc or bc) on ``table``: with ``config`` None by :func:`default_config`
+    (otherwise ``config`` as given, ``history`` replacing its history when not None); ``finetune``
+    None fine-tunes by leader replay exactly when the table is real and has stretches behind a
+    leader (and the model has one vector per driver or none), with ``finetune_config`` or else
+    :func:`default_finetune_config`."""
+    config = config if config is not None else default_config(table, algo=algo, n_styles=n_styles)
+    if history is not None:
+        config = replace(config, history=history)
     if finetune is None:
-        finetune = real and n_styles is None and bool(replay_segments(table))
+        finetune = is_real(table) and n_styles is None and bool(replay_segments(table))
     model = train(table, algo=algo, n_styles=n_styles, config=config, progress=progress)
     if finetune:
-        ft = finetune_config if finetune_config is not None else FinetuneConfig(seed=config.seed)
+        ft = finetune_config if finetune_config is not None else default_finetune_config(table, config)
         model = finetune_replay(model, table, config=ft, progress=progress)
     return model

@@ -86,7 +86,7 @@ class StyleBCTrainer:
         # fused: one kernel per optimiser step instead of a Python loop over parameters.
         self.target_opt = torch.optim.Adam(net.target.parameters(), lr=config.lr, fused=True)
         if net.style is not None:
-            self.style_opt = torch.optim.Adam(net.style.policy.parameters(), lr=config.lr, fused=True)
+            self.style_opt = torch.optim.Adam(net.style.omega(), lr=config.lr, fused=True)
             self.set_style_table(net.style_table.weight.detach())
 
     @classmethod
@@ -128,7 +128,7 @@ class StyleBCTrainer:
         for layer in self.net.style.policy:
             if isinstance(layer, nn.Linear):
                 layer.reset_parameters()
-        self.style_opt = torch.optim.Adam(self.net.style.policy.parameters(), lr=self.config.lr, fused=True)
+        self.style_opt = torch.optim.Adam(self.net.style.omega(), lr=self.config.lr, fused=True)
         self.set_style_table(torch.randn(n_rows, self.config.style_dim, device=self.obs.device) * self.config.style_init_std)
 
     def step(self, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:

@@ -1,0 +1,81 @@
+"""The physics-informed policy (prior "idm"): IDM plus a bounded learned residual."""
+
+import numpy as np
+import pytest
+import torch
+
+from driverstyle.generate import generate
+from driverstyle.idm import idm_accel
+from driverstyle.learn.model import IDM_PRIOR_INIT, NumpyPolicy, TrainConfig, idm_prior_accel, load, save
+from driverstyle.learn.observation import features_from_table
+from driverstyle.learn.train import train
+from driverstyle.types import DriverstyleError
+
+SMALL = dict(epochs=2, shared_sizes=(32, 32), policy_sizes=(16,), seed=0, prior="idm", style_dim=5, history=2)
+
+
+@pytest.fixture(scope="module")
+def table():
+    return generate(styles=["aggressive", "conservative"], drivers_per_style=2, episodes=1, duration=10.0, seed=3, progress=False).table
+
+
+@pytest.fixture(scope="module")
+def model(table):
+    return train(table, config=TrainConfig(**SMALL), progress=False)
+
+
+def test_prior_is_the_idm_of_the_project():
+    """The prior's formula is the IDM of driverstyle.idm (the same s* clipped at zero), in numpy and torch."""
+    v0, tau, s0, a, b = IDM_PRIOR_INIT
+    speed, gap, leader = np.array([0.0, 10.0, 25.0, 30.0]), np.array([5.0, 20.0, 15.0, 200.0]), np.array([2.0, 8.0, 20.0, 30.0])
+    log_params = np.log(np.array(IDM_PRIOR_INIT))
+    ours = idm_prior_accel(speed, gap, leader - speed, log_params, max_decel=9.0)
+    reference = np.maximum(-9.0, idm_accel(speed, gap, leader, accel=a, decel=b, tau=tau, min_gap=s0, desired_speed=v0, delta=4.0))
+    np.testing.assert_allclose(ours, reference, rtol=1e-6)
+    torch_ours = idm_prior_accel(*(torch.as_tensor(x) for x in (speed, gap, leader - speed, log_params)), max_decel=9.0)
+    np.testing.assert_allclose(torch_ours.numpy(), ours, rtol=1e-6)
+
+
+def test_a_style_vector_is_the_drivers_idm_and_the_residual_is_bounded(model, table):
+    prior = model.net.style.prior
+    assert model.style_vectors.shape[1] == 5 and prior is not None
+    zero = prior.driver_log_params(torch.zeros(1, 5))
+    assert torch.equal(zero[0], prior.log_params)  # c = 0: the population's IDM
+    far = prior.driver_log_params(torch.full((1, 5), 50.0))
+    assert torch.all(far - prior.log_params <= model.config.prior_bound + 1e-6)
+    # However wild ω's output, the policy stays within residual_bound of its IDM.
+    obs = torch.as_tensor(features_from_table(table, history=model.config.history)[:64])
+    x = model.net.normalise_obs(obs)
+    with torch.no_grad():
+        for layer in model.net.target.policy:
+            if isinstance(layer, torch.nn.Linear):
+                layer.bias.add_(100.0)
+        try:
+            mean, _ = model.net.target(x)
+        finally:
+            for layer in model.net.target.policy:
+                if isinstance(layer, torch.nn.Linear):
+                    layer.bias.sub_(100.0)
+        accel = mean * model.net.act_std + model.net.act_mean
+        idm = idm_prior_accel(obs[:, 0], obs[:, 1], obs[:, 2], model.net.target.prior.log_params, max_decel=9.0)
+    assert torch.all((accel - idm).abs() <= model.config.residual_bound + 1e-4)
+    assert (accel - idm).abs().max() > 0.5 * model.config.residual_bound  # the bias did push it
+
+
+def test_numpy_policy_and_model_file_agree_with_the_prior(model, table, tmp_path):
+    features = features_from_table(table, history=model.config.history)[:40]
+    index = np.arange(40) % len(model.driver_ids)
+    index[::5] = -1  # some drivers unknown: the population policy
+    expected = model.act(features, index)
+    np.testing.assert_allclose(NumpyPolicy(model, index)(features), expected, atol=1e-4)
+    save(model, tmp_path / "m.pt")
+    np.testing.assert_allclose(load(tmp_path / "m.pt").act(features, index), expected, atol=1e-6)
+
+
+def test_prior_settings_are_checked():
+    with pytest.raises(DriverstyleError, match="style_dim=8 with prior 'idm'"):
+        TrainConfig(prior="idm")
+    with pytest.raises(DriverstyleError, match="prior='gipps'"):
+        TrainConfig(prior="gipps")
+    with pytest.raises(DriverstyleError, match="residual_bound"):
+        TrainConfig(prior="idm", style_dim=5, residual_bound=0.0)
