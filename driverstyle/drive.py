@@ -18,7 +18,7 @@ import torch
 from tqdm.auto import tqdm
 
 from driverstyle.generate import episode_seed
-from driverstyle.learn.model import NumpyPolicy
+from driverstyle.learn.model import MeanPolicy
 from driverstyle.learn.observation import features_from_arrays
 from driverstyle.scenario import DEFAULT_SCENARIO, EpisodeSpec, load_scenario
 from driverstyle.sim.base import FollowerState, run_episode
@@ -41,9 +41,9 @@ class PolicyController:
         self.rng = rng
         self.history = int(model.config.history)
         self._past: deque[FollowerState] = deque(maxlen=self.history + 1)
-        # The mean action runs in numpy with the weights copied once (torch's per-call
-        # overhead dominates a forward over a few dozen rows); sampling goes through torch.
-        self._mean_action = None if sample else NumpyPolicy(model, self.driver_index if model.uses_styles else None)
+        # The mean action runs on plain tensors with the weights copied once (the modules'
+        # per-call overhead dominates a forward over a few dozen rows); sampling goes through act.
+        self._mean_action = None if sample else MeanPolicy(model, self.driver_index if model.uses_styles else None)
 
     def __call__(self, state: FollowerState) -> np.ndarray:
         if not self._past:

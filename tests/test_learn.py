@@ -6,6 +6,7 @@ followers driven by the IDM with three clearly different parameter sets, dt = 0.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import pickle
 
@@ -14,7 +15,7 @@ import pandas as pd
 import pytest
 import torch
 
-from driverstyle.learn.model import FORMAT_TAG, FORMAT_VERSION, StyleBCModel, StyleBCNet, TrainConfig, load, save
+from driverstyle.learn.model import FORMAT_TAG, FORMAT_VERSION, POPULATION, MeanPolicy, StyleBCModel, StyleBCNet, TrainConfig, load, save
 from driverstyle.learn.observation import features_from_arrays, features_from_table
 from driverstyle.learn.train import StyleBCTrainer, TrainingData, accel_rmse_per_driver, assign_episodes, train
 from driverstyle.types import DriverstyleError, ModelFileError, TableError, UnknownDriverError
@@ -306,6 +307,26 @@ def test_act_is_batched_and_bc_ignores_the_driver(split, stylebc, bc):
     drawn = stylebc.act(features, index, sample=True, rng=np.random.default_rng(3))
     assert np.array_equal(drawn, stylebc.act(features, index, sample=True, rng=np.random.default_rng(3)))
     assert not np.allclose(drawn, batched)
+
+
+def test_mean_policy_is_act_for_every_kind_of_row(split, stylebc, bc):
+    """MeanPolicy (the simulators' forward) gives act's mean action: full-weight drivers, shrunk
+    ones, the population, bc, and a style head without hidden layers."""
+    rows = split[1]
+    features = features_from_table(rows)
+    index = np.array([stylebc.driver_index(d) for d in rows["driver_id"]])
+    mixed = np.where(np.arange(len(index)) % 3 == 0, POPULATION, index)
+    shrunk = dataclasses.replace(stylebc, driver_weights=np.linspace(0.0, 1.0, len(stylebc.driver_ids)))
+    config = dataclasses.replace(FAST, policy_sizes=(), history=1)
+    bare = dataclasses.replace(stylebc, config=config, net=StyleBCNet(n_features=8, n_styles=stylebc.n_styles, config=config, with_style=True))
+    wide = np.concatenate([features, features[::-1]], axis=1)
+    for model, x, drivers in ((stylebc, features, index), (stylebc, features, mixed), (stylebc, features, None), (stylebc, features, 3),
+                              (shrunk, features, index), (shrunk, features, mixed), (bc, features, index), (bare, wide, index)):
+        np.testing.assert_allclose(MeanPolicy(model)(x, drivers), model.act(x, drivers), rtol=0, atol=1e-5)
+    fixed = MeanPolicy(stylebc, index)  # a fixed set of vehicles: the index given once
+    np.testing.assert_allclose(fixed(features), stylebc.act(features, index), rtol=0, atol=1e-5)
+    with pytest.raises(UnknownDriverError):
+        MeanPolicy(stylebc)(features[:2], np.array([0, 99]))
 
 
 def test_unknown_driver_and_unknown_algorithm_are_named(split, stylebc):

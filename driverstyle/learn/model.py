@@ -361,15 +361,21 @@ class StyleBCModel:
         positions = self._positions
         return np.array([positions.get(str(d), POPULATION) for d in driver_ids], dtype=np.int64)
 
+    def checked_index(self, driver_index, n: int) -> np.ndarray:
+        """``driver_index`` (per row, or one for all) as ``n`` driver indices; raises
+        :class:`UnknownDriverError` for an index the model does not have."""
+        index = np.broadcast_to(np.asarray(driver_index, dtype=np.int64), (n,))
+        if len(index) and (index.min() < POPULATION or index.max() >= len(self.driver_ids)):
+            outside = index[(index < POPULATION) | (index >= len(self.driver_ids))]
+            raise UnknownDriverError(f"driver index {int(outside[0])} is outside 0..{len(self.driver_ids) - 1} (the model knows {len(self.driver_ids)} drivers; {POPULATION} is the population)")
+        return index
+
     def blend(self, driver_index, n: int) -> tuple[torch.Tensor | None, np.ndarray]:
         """Rows of C and blend weights (see :attr:`driver_weights`) for ``n`` vehicles: ``(None,
         zeros)`` without styles; a :data:`POPULATION` index takes weight 0."""
         if driver_index is None or not self.uses_styles:
             return None, np.zeros(n)
-        index = np.broadcast_to(np.asarray(driver_index, dtype=np.int64), (n,))
-        outside = index[(index < POPULATION) | (index >= len(self.driver_ids))]
-        if len(outside):
-            raise UnknownDriverError(f"driver index {int(outside[0])} is outside 0..{len(self.driver_ids) - 1} (the model knows {len(self.driver_ids)} drivers; {POPULATION} is the population)")
+        index = self.checked_index(driver_index, n)
         known = index >= 0
         safe = np.where(known, index, 0)
         return torch.as_tensor(self.driver_rows[safe]), np.where(known, self.driver_weights[safe], 0.0)
@@ -383,10 +389,7 @@ class StyleBCModel:
         from the policy's Gaussian with ``rng``; either way capped by :func:`safe_accel` when the
         model was trained with ``safety``.
         """
-        obs = np.asarray(features, dtype=np.float32)
-        obs = obs[None, :] if obs.ndim == 1 else obs  # one vehicle
-        if obs.ndim != 2 or obs.shape[1] != self.n_features:
-            raise DriverstyleError(f"features must have {self.n_features} columns ({', '.join(FEATURE_NAMES)} × {self.config.history + 1} rows); got shape {np.shape(features)}")
+        obs = self.observations(features)
         rows, weights = self.blend(driver_index, len(obs))
         device = self.net.obs_mean.device
         with torch.no_grad():
@@ -398,6 +401,14 @@ class StyleBCModel:
                 mean = mean + noise * log_std.exp()
             accel = (mean * self.net.act_std + self.net.act_mean).cpu().numpy().astype(np.float64)
         return self.cap(obs, accel)
+
+    def observations(self, features) -> np.ndarray:
+        """``features`` as the float32 (n, n_features) array the policy takes (one row: one vehicle)."""
+        obs = np.asarray(features, dtype=np.float32)
+        obs = obs[None, :] if obs.ndim == 1 else obs  # one vehicle
+        if obs.ndim != 2 or obs.shape[1] != self.n_features:
+            raise DriverstyleError(f"features must have {self.n_features} columns ({', '.join(FEATURE_NAMES)} × {self.config.history + 1} rows); got shape {np.shape(features)}")
+        return obs
 
     def cap(self, features: np.ndarray, accel: np.ndarray) -> np.ndarray:
         """``accel`` capped by :func:`safe_accel` on the current rows of ``features`` (with ``safety``)."""
@@ -571,44 +582,81 @@ def _one_line(exc: BaseException) -> str:
     return text if len(text) <= 160 else text[:157] + "..."
 
 
-class NumpyPolicy:
-    """The mean action of a model for a fixed set of vehicles, in numpy.
+class MeanPolicy:
+    """The mean action of a model, :meth:`StyleBCModel.act` without ``sample`` (the same numbers
+    to ~1e-6 m/s²), for a simulator controller that calls it every step.
 
-    A simulator controller calls the policy once per step for a few dozen vehicles; at that size
-    torch's per-call overhead is most of the cost, so the weights are copied into numpy once
-    and the style vectors of the vehicles' drivers looked up once. Same numbers as
-    :meth:`StyleBCModel.act` (float32 throughout, to ~1e-6 m/s²).
+    ``act`` pays torch's module machinery on every call, most of its cost at a few dozen rows;
+    here the layers are plain float32 tensors and what depends only on the driver is computed
+    once per model rather than per call or per vehicle: each driver's blend weight, and its style
+    head's bias. The style policy's first head layer acts on [shared features, c], and c is
+    constant per driver, so ``W_c·c + b`` is one bias row per driver: the style head is a plain
+    matmul plus a gathered bias row. The target policy runs only when some row has weight < 1,
+    the style policy only when some row has weight > 0, and of the last layer only the mean
+    column. Vehicles come and go, so the driver index is given per call (or once, for a fixed
+    set).
     """
 
-    def __init__(self, model: StyleBCModel, driver_index: np.ndarray | None) -> None:
+    def __init__(self, model: StyleBCModel, driver_index: np.ndarray | int | None = None) -> None:
         net = model.net
-        rows, weights = model.blend(driver_index, 1 if driver_index is None else len(np.atleast_1d(driver_index)))
-        as_np = lambda t: t.detach().cpu().numpy().astype(np.float32)  # noqa: E731
-        layers = lambda seq: [(as_np(m.weight).T, as_np(m.bias)) if isinstance(m, nn.Linear) else None for m in seq]  # noqa: E731
-        # Only the policies some vehicle needs: the target one (weight < 1), the style one (weight > 0).
-        self.weights = weights.astype(np.float32)[:, None] if rows is not None else None
-        self.target = None if rows is not None and (weights == 1).all() else (layers(net.target.shared), layers(net.target.policy))
-        self.style = None if rows is None or not (weights > 0).any() else (layers(net.style.shared), layers(net.style.policy))
-        self.codes = None if self.style is None else as_np(net.style_table.weight)[rows.numpy()]
-        self.obs_mean, self.obs_std = as_np(net.obs_mean), as_np(net.obs_std)
-        self.act_mean, self.act_std = float(net.act_mean), float(net.act_std)
+        plain = lambda t: t.detach().to("cpu", torch.float32).clone()  # noqa: E731
+        linears = lambda *seqs: [(plain(m.weight).T.contiguous(), plain(m.bias)) for seq in seqs for m in seq if isinstance(m, nn.Linear)]  # noqa: E731
         self.model = model
+        self.driver_index = driver_index
+        self.target = self._mean_only(linears(net.target.shared, net.target.policy))
+        self.style = None
+        if model.uses_styles and net.style is not None:
+            layers = linears(net.style.shared, net.style.policy)
+            self.head = len(layers) - sum(isinstance(m, nn.Linear) for m in net.style.policy)  # the layer fed with [features, c]
+            w, b = layers[self.head]
+            width = w.shape[0] - model.config.style_dim
+            codes = plain(net.style_table.weight)[torch.as_tensor(model.driver_rows, dtype=torch.long)]
+            layers[self.head] = (w[:width].contiguous(), b)
+            # One row per driver, and a last one for POPULATION (−1 indexes it; its weight is 0).
+            bias = torch.cat([torch.addmm(b, codes, w[width:]), b[None, :]]).numpy()
+            self.style = self._mean_only(layers)
+            self.style_bias = np.ascontiguousarray(bias[:, :1] if self.head == len(layers) - 1 else bias)
+            self.weights = np.append(model.driver_weights, 0.0).astype(np.float32)
+        self.obs_mean, self.obs_std = plain(net.obs_mean), plain(net.obs_std)
+        self.act_mean, self.act_std = plain(net.act_mean), plain(net.act_std)
 
     @staticmethod
-    def _run(layers, x: np.ndarray) -> np.ndarray:
-        for layer in layers:
-            x = np.tanh(x) if layer is None else x @ layer[0] + layer[1]
-        return x
+    def _mean_only(layers: list) -> list:
+        w, b = layers[-1]
+        return [*layers[:-1], (w[:, :1].contiguous(), b[:1].contiguous())]  # (mean, log_std) → mean
 
-    def __call__(self, features: np.ndarray) -> np.ndarray:
-        """Accelerations (m/s², float64) for ``features`` of the vehicles, in the fixed order."""
-        x = (np.asarray(features, dtype=np.float32) - self.obs_mean) / self.obs_std
-        mean = None
-        if self.style is not None:
-            shared, policy = self.style
-            mean = self._run(policy, np.concatenate([self._run(shared, x), self.codes], axis=1))[:, 0]
-        if self.target is not None:
-            shared, policy = self.target
-            target = self._run(policy, self._run(shared, x))[:, 0]
-            mean = target if mean is None else target + self.weights[:, 0] * (mean - target)
-        return self.model.cap(features, mean.astype(np.float64) * self.act_std + self.act_mean)
+    @staticmethod
+    def _run(layers: list, x: torch.Tensor, row_bias: torch.Tensor | None = None, at: int = -1) -> torch.Tensor:
+        """The mean output of linear layers with tanh between; layer ``at`` takes ``row_bias``."""
+        last = len(layers) - 1
+        for i, (w, b) in enumerate(layers):
+            x = torch.addmm(row_bias if i == at else b, x, w)
+            if i < last:
+                x.tanh_()
+        return x[:, 0]
+
+    def __call__(self, features: np.ndarray, driver_index: np.ndarray | int | None = None) -> np.ndarray:
+        """Accelerations (m/s², float64) for ``features``; ``driver_index`` per row (or one for
+        all; None: the one given at construction), as in :meth:`StyleBCModel.act`."""
+        obs = self.model.observations(features)
+        index = self.driver_index if driver_index is None else driver_index
+        # One thread: with more, they spin-wait for each other on every matmul of a step
+        # (measured 100x slower at 30 rows on a busy 2-core machine).
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            with torch.inference_mode():
+                x = (torch.from_numpy(obs) - self.obs_mean) / self.obs_std
+                if self.style is None or index is None:
+                    mean = self._run(self.target, x)
+                else:
+                    index = self.model.checked_index(index, len(obs))
+                    weights = self.weights[index]
+                    mean = self._run(self.style, x, torch.from_numpy(self.style_bias[index]), self.head) if (weights > 0).any() else None
+                    if not (weights == 1).all():
+                        target = self._run(self.target, x)
+                        mean = target if mean is None else target + torch.from_numpy(weights) * (mean - target)
+                accel = (mean * self.act_std + self.act_mean).numpy().astype(np.float64)
+        finally:
+            torch.set_num_threads(threads)
+        return self.model.cap(obs, accel)
