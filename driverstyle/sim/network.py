@@ -31,8 +31,11 @@ from __future__ import annotations
 import os
 import re
 import tempfile
+from collections import deque
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
+from itertools import repeat
+from operator import itemgetter, methodcaller
 from pathlib import Path
 from xml.sax.saxutils import quoteattr
 
@@ -327,30 +330,32 @@ class NetworkSim:
 
     def read(self) -> None:
         """The one batch read of every subscribed vehicle for this step (after :meth:`step` and
-        the departures' subscriptions)."""
+        the departures' subscriptions). The per-vehicle work is C-level lookups (``map`` and
+        ``itemgetter`` over libsumo's dicts), not Python loops: it runs every step for every vehicle."""
         lib = self._lib
         self._results = results = lib.vehicle.getAllSubscriptionResults()
         # Each lane's vehicles, upstream first: a vehicle's leader on its lane is the next one.
         flat: list[str] = []
-        codes = []
-        leader_next = []
+        codes, ends = [], []
         for lane_id, r in lib.lane.getAllSubscriptionResults().items():
             on_lane = r[self._lane_vehicles_key]
             if on_lane:
                 flat.extend(on_lane)
-                codes.append(np.full(len(on_lane), self._lane_code[lane_id]))
-                nxt = np.ones(len(on_lane), dtype=bool)
-                nxt[-1] = False
-                leader_next.append(nxt)
+                codes.append((self._lane_code[lane_id], len(on_lane)))
         n = len(flat)
-        self._row_of = dict(zip(flat, range(n)))
-        k_speed, k_pos = self._base_vars
-        rows = [results[v] for v in flat]
         self._flat = flat
-        self._speed_all = np.array([r[k_speed] for r in rows], dtype=float)
-        self._pos_all = np.array([r[k_pos] for r in rows], dtype=float)
-        self._code_all = np.concatenate(codes) if codes else np.zeros(0, dtype=np.int64)
-        self._leader_all = np.where(np.concatenate(leader_next), np.arange(1, n + 1), -1) if n else np.zeros(0, dtype=np.int64)
+        self._row_of = dict(zip(flat, range(n)))
+        code, count = np.array(codes, dtype=np.int64).reshape(-1, 2).T
+        self._code_all = np.repeat(code, count)
+        last = np.cumsum(count) - 1  # a lane's first vehicle (downstream end) has no leader on it
+        self._leader_all = np.arange(1, n + 1)
+        self._leader_all[last] = -1
+        # Subscription results in lane order; one dict per vehicle.
+        self._rows = rows = itemgetter(*flat)(results) if n > 1 else tuple(results[v] for v in flat)
+        k_speed, k_pos = self._base_vars
+        self._speed_all = np.fromiter(map(itemgetter(k_speed), rows), float, n)
+        self._pos_all = np.fromiter(map(itemgetter(k_pos), rows), float, n)
+        self._length_all = np.fromiter(map(self._length.get, flat, repeat(0.0)), float, n)
 
     def state(self, ids: list[str], min_gap: np.ndarray, *, odometer: bool = True) -> StepState:
         """The batch-read state of tracked vehicles ``ids``. A vehicle's leader is the next one
@@ -361,27 +366,23 @@ class NetworkSim:
         driven (subscribed for recorded vehicles only)."""
         lib, results = self._lib, self._results
         n = len(ids)
-        row_of = self._row_of
-        rows = np.fromiter((row_of.get(v, -1) for v in ids), np.int64, n)
+        rows = np.fromiter(map(self._row_of.get, ids, repeat(-1)), np.int64, n)
         if not len(self._speed_all):  # nobody on a lane: all teleporting
             rows[:] = -1
             self._flat = [""]
-            self._speed_all = self._pos_all = np.zeros(1)
+            self._rows = ({},)
+            self._speed_all = self._pos_all = self._length_all = np.zeros(1)
             self._code_all = self._leader_all = np.full(1, -1, dtype=np.int64)
-        seen = rows >= 0
-        r = np.where(seen, rows, 0)
-        code = np.where(seen, self._code_all[r], -1)
-        present = code >= 0
-        c = np.maximum(code, 0)
+        present = rows >= 0
+        r = np.where(present, rows, 0)
+        c = np.where(present, self._code_all[r], 0)
         lane_length = self._lane_length[c] if len(self._lane_length) else np.zeros(n)
         speed = np.where(present, self._speed_all[r], np.nan)
         pos = self._pos_all[r]
         lead = np.where(present, self._leader_all[r], -1)
         has = lead >= 0
         ll = np.maximum(lead, 0)
-        flat, length = self._flat, self._length
-        leader_length = np.array([length.get(flat[j], 0.0) for j in ll.tolist()], dtype=float)
-        gap = np.where(has, self._pos_all[ll] - leader_length - pos, np.nan)
+        gap = np.where(has, self._pos_all[ll] - self._length_all[ll] - pos, np.nan)
         leader_speed = np.where(has, self._speed_all[ll], np.nan)
         # Leaders beyond the lane's end, from SUMO's own search.
         need = present & ~has & (lane_length - pos < LEADER_LOOKAHEAD)
@@ -392,6 +393,7 @@ class NetworkSim:
             self._leader_subscribed.discard(vid)
             if vid in self._vars:
                 lib.vehicle.subscribe(vid, self._vars[vid])
+        row_of = self._row_of
         for i in needing.tolist():
             vid = ids[i]
             if vid not in self._leader_subscribed:
@@ -409,9 +411,11 @@ class NetworkSim:
             none = ~(gap <= LEADER_LOOKAHEAD)
         gap[none] = np.nan
         leader_speed[none] = np.nan
-        k_dist = lib.VAR_DISTANCE
-        distance = (np.array([results[v].get(k_dist, np.nan) if p else np.nan for v, p in zip(ids, present)])
-                    if odometer else np.full(n, np.nan))
+        if odometer:  # VAR_DISTANCE is in recorded vehicles' subscriptions only
+            driven = np.fromiter(map(methodcaller("get", lib.VAR_DISTANCE, np.nan), self._rows), float, len(self._rows))
+            distance = np.where(present, driven[r], np.nan)
+        else:
+            distance = np.full(n, np.nan)
         return StepState(speed=speed, lane=np.where(present, self._lane_index[c], -1), distance=distance,
                          allowed_speed=np.where(present, self._lane_speed[c], np.nan),
                          gap=gap, leader_speed=leader_speed, present=present)
@@ -419,8 +423,7 @@ class NetworkSim:
     def command(self, ids: list[str], speed: np.ndarray) -> None:
         """Set the controlled vehicles' speeds for the next step (m/s)."""
         set_speed = self._lib._libsumo.vehicle_setSpeed  # the C call, without the wrapper's overhead
-        for vid, v in zip(ids, speed.tolist()):
-            set_speed(vid, v)
+        deque(map(set_speed, ids, speed.tolist()), maxlen=0)  # called from C, without a Python loop
 
     def emergency_braking_warnings(self) -> int:
         """SUMO's "performs emergency braking" warnings so far (from its message log)."""
