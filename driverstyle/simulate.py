@@ -13,8 +13,9 @@ vehicles (drawn per vehicle from the seed) and the ``drivers`` to draw from::
     drivers = { "i80-0400-0415:1003" = 2.0, "i80-0400-0415:1010" = 1.0 }   # ids with weights
 
 Every step the learned vehicles' accelerations come from ONE batched forward of the policy
-(:meth:`StyleBCModel.act` with a per-row driver index: each row with its driver's style vector
-and its own observation history); the speeds are set through
+(:class:`~driverstyle.learn.model.MeanPolicy`, the mean action of :meth:`StyleBCModel.act`, with a
+per-row driver index: each row with its driver's style and its own observation history); the
+speeds are set through
 libsumo (:mod:`driverstyle.sim.network`, which also says what SUMO keeps: traffic lights, right of
 way, lane changes).
 
@@ -45,6 +46,7 @@ import tempfile
 import time
 import zlib
 from dataclasses import dataclass, field
+from itertools import compress
 from pathlib import Path
 
 import numpy as np
@@ -52,6 +54,7 @@ import torch
 from tqdm.auto import tqdm
 
 from driverstyle import __version__
+from driverstyle.learn.model import MeanPolicy
 from driverstyle.learn.observation import features_from_arrays
 from driverstyle.table import atomic_write
 from driverstyle.tomlfile import read_toml
@@ -355,28 +358,29 @@ class _Tracked:
         self.has_prev = np.zeros(0, dtype=bool)
         self.segment = np.zeros(0, dtype=np.int64)
 
-    def add(self, vid: str, *, learned: bool, driver: int, min_gap: float, speed_factor: float, decel: float, record: bool, key: int) -> None:
-        self.ids.append(vid)
-        app = lambda a, v: np.append(a, np.asarray([v], dtype=a.dtype))  # noqa: E731
-        self.learned = app(self.learned, learned)
-        self.driver = app(self.driver, driver)
-        self.min_gap = app(self.min_gap, min_gap)
-        self.speed_factor = app(self.speed_factor, speed_factor)
-        self.decel = app(self.decel, decel)
-        self.record = app(self.record, record)
-        self.fresh = app(self.fresh, True)
-        self.commanded = app(self.commanded, np.nan)
-        self.key = app(self.key, key)
-        self.has_prev = app(self.has_prev, False)
-        self.segment = app(self.segment, 0)
-        self.prev_lane = app(self.prev_lane, 0)
-        for k in self.hist:
-            self.hist[k] = np.vstack([self.hist[k], np.zeros((1, self.history + 1))])
-        for k in self.prev:
-            self.prev[k] = app(self.prev[k], np.nan)
+    def add(self, new: list[dict]) -> None:
+        """Append the vehicles that departed in one step, each a dict of ``vid``, ``learned``,
+        ``driver``, ``min_gap``, ``speed_factor``, ``decel``, ``record`` and ``key``: one
+        concatenation per array and step rather than per vehicle (a thousand vehicles can
+        depart in the first step)."""
+        if not new:
+            return
+        m = len(new)
+        self.ids.extend(v["vid"] for v in new)
+        column = lambda name, a: np.concatenate([a, np.array([v[name] for v in new], dtype=a.dtype)])  # noqa: E731
+        for name in ("learned", "driver", "min_gap", "speed_factor", "decel", "record", "key"):
+            setattr(self, name, column(name, getattr(self, name)))
+        grow = lambda a, value: np.concatenate([a, np.full((m, *a.shape[1:]), value, dtype=a.dtype)])  # noqa: E731
+        self.fresh = grow(self.fresh, True)
+        self.commanded = grow(self.commanded, np.nan)
+        self.has_prev = grow(self.has_prev, False)
+        self.segment = grow(self.segment, 0)
+        self.prev_lane = grow(self.prev_lane, 0)
+        self.hist = {k: grow(v, 0.0) for k, v in self.hist.items()}
+        self.prev = {k: grow(v, np.nan) for k, v in self.prev.items()}
 
     def keep(self, mask: np.ndarray) -> None:
-        self.ids = [v for v, m in zip(self.ids, mask) if m]
+        self.ids = list(compress(self.ids, mask))
         for name in ("learned", "driver", "min_gap", "speed_factor", "decel", "record", "fresh", "commanded", "key", "has_prev", "segment", "prev_lane"):
             setattr(self, name, getattr(self, name)[mask])
         self.hist = {k: v[mask] for k, v in self.hist.items()}
@@ -486,6 +490,7 @@ def _loop(config, model, work, assignment, resolved, *, tracked, stream, record,
     learned_total = 0
     dt = config.step_length
     every_dt = record_every * dt
+    policy = MeanPolicy(model)  # the forward of act, its per-driver parts computed once
     with NetworkSim(config, work, seed=seed, end=end, sumo_safety=sumo_safety) as sim:
         stop = sim.end
         bar = tqdm(total=None if stop is None else round(stop - config.begin, 6), desc="simulate", unit="sim s",
@@ -501,6 +506,7 @@ def _loop(config, model, work, assignment, resolved, *, tracked, stream, record,
             spent["sumo_step"] += time.perf_counter() - clock
             steps += 1
             t = sim.time
+            departing = []
             for vid in departed:
                 type_id = sim.vehicle_type(vid)
                 rule_key = type_id if type_id in assignment.vtypes else None
@@ -529,12 +535,13 @@ def _loop(config, model, work, assignment, resolved, *, tracked, stream, record,
                     who = model.driver_ids[driver] if learned else f"sumo:{vid}"
                     style = (model.driver_styles.get(who) or "") if learned else ""
                     stream.names.append((who, vid, style, vid, type_id, learned))
-                tracked.add(vid, learned=learned, driver=driver, min_gap=min_gap, speed_factor=speed_factor,
-                            decel=sim.type_value(type_id, "Decel"), record=rec, key=key)
+                departing.append(dict(vid=vid, learned=learned, driver=driver, min_gap=min_gap, speed_factor=speed_factor,
+                                      decel=sim.type_value(type_id, "Decel"), record=rec, key=key))
+            tracked.add(departing)
             if arrived and tracked.ids:
-                keep = np.array([v not in arrived for v in tracked.ids], dtype=bool)
-                if not keep.all():
-                    tracked.keep(keep)
+                gone = np.fromiter(map(arrived.__contains__, tracked.ids), bool, len(tracked.ids))
+                if gone.any():
+                    tracked.keep(~gone)
             clock = time.perf_counter()
             sim.read()
             spent["read"] += time.perf_counter() - clock
@@ -560,11 +567,11 @@ def _loop(config, model, work, assignment, resolved, *, tracked, stream, record,
                         feats = policy_features(state.speed[rows], state.gap[rows], state.leader_speed[rows], k)
                     cap = state.allowed_speed[rows] * tracked.speed_factor[rows]
                     clock = time.perf_counter()
-                    accel = model.act(feats, tracked.driver[rows])
+                    accel = policy(feats, tracked.driver[rows])
                     spent["policy"] += time.perf_counter() - clock
                     target = next_speed(state.speed[rows], accel, k, cap, tracked.decel[rows], dt)
                     clock = time.perf_counter()
-                    sim.command([tracked.ids[i] for i in rows.tolist()], target)
+                    sim.command(tracked.ids if len(rows) == len(tracked.ids) else list(compress(tracked.ids, control)), target)
                     spent["apply"] += time.perf_counter() - clock
                     tracked.commanded[rows] = target
                     over_limit += int(np.count_nonzero(state.speed[rows] > cap + _INTERVENTION_TOLERANCE))

@@ -13,7 +13,7 @@ import pytest
 
 from driverstyle import simulate as sim_module
 from driverstyle.cli import main
-from driverstyle.learn.model import TrainConfig, load, save
+from driverstyle.learn.model import MeanPolicy, TrainConfig, load, save
 from driverstyle.learn.train import train
 from driverstyle.generate import generate
 from driverstyle.sim.network import build_city_grid, parse_sumocfg
@@ -64,13 +64,13 @@ def test_a_run_writes_run_json_the_table_and_sumos_outputs(world, tmp_path):
 def test_one_batched_forward_per_step_for_all_learned_vehicles(world, tmp_path, monkeypatch):
     model = load(world["model"])
     calls = []
-    real_act = type(model).act
+    real_forward = MeanPolicy.__call__
 
-    def counting_act(self, features, driver_index=None, **kw):
+    def counting_forward(self, features, driver_index=None):
         calls.append((len(features), np.asarray(driver_index).copy()))
-        return real_act(self, features, driver_index, **kw)
+        return real_forward(self, features, driver_index)
 
-    monkeypatch.setattr(type(model), "act", counting_act)
+    monkeypatch.setattr(MeanPolicy, "__call__", counting_forward)
     info = simulate(world["cfg"], model, tmp_path / "out", assignment=assignment_from_flags(share=1.0), end=END, progress=False)
     assert len(calls) <= info["steps"] and max(n for n, _ in calls) > 3  # several vehicles in one forward
     drivers = {int(i) for _, idx in calls for i in idx}
