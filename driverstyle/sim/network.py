@@ -24,6 +24,13 @@ list. SUMO's own leader search
 its end, switched as they get there: subscribing it for all vehicles made SUMO's step 3x slower.
 Per-vehicle calls happen only on events (a departure, a new lane or vType, that switch) and to
 set the controlled vehicles' speeds.
+
+What the batch read costs is mostly SUMO's and libsumo's (measured on a 1000-vehicle highway):
+the two subscribed variables add ≈ 0.9 ms to SUMO's step (≈ 1.2 ms without them), and libsumo's
+conversion of the results to Python dicts ≈ 0.6 ms; driverstyle's own share is C-level lookups
+over those dicts. A simulation-domain context subscription (one for all vehicles) costs the same
+as per-vehicle ones, and lane or edge context subscriptions (range 0) miss vehicles; the speed
+mode and the envelope vType leave SUMO's step as it is.
 """
 
 from __future__ import annotations
