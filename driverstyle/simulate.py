@@ -50,7 +50,6 @@ from itertools import compress
 from pathlib import Path
 
 import numpy as np
-import torch
 from tqdm.auto import tqdm
 
 from driverstyle import __version__
@@ -469,16 +468,10 @@ def _run(config, model, work: Path, assignment: Assignment, resolved: dict, *, r
          end: float | None, reference_speed: float, sumo_safety: bool, progress: bool) -> dict:
     tracked = _Tracked(int(model.config.history))
     stream = TrajectoryStream(work / "trajectories.parquet") if record != "none" else None
-    # One forward per step over all learned vehicles, on one thread: with several, BLAS threads
-    # spin-wait for each other every step (measured 10x slower on a busy 2-core machine).
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        return _loop(config, model, work, assignment, resolved, tracked=tracked, stream=stream, record=record,
-                     record_every=record_every, seed=seed, end=end, reference_speed=reference_speed,
-                     sumo_safety=sumo_safety, progress=progress)
-    finally:
-        torch.set_num_threads(threads)
+    # The forward runs on one thread (MeanPolicy sees to it: several spin-wait for each other).
+    return _loop(config, model, work, assignment, resolved, tracked=tracked, stream=stream, record=record,
+                 record_every=record_every, seed=seed, end=end, reference_speed=reference_speed,
+                 sumo_safety=sumo_safety, progress=progress)
 
 
 def _loop(config, model, work, assignment, resolved, *, tracked, stream, record, record_every, seed, end, reference_speed,
