@@ -323,6 +323,7 @@ def test_mean_policy_is_act_for_every_kind_of_row(split, stylebc, bc):
     for model, x, drivers in ((stylebc, features, index), (stylebc, features, mixed), (stylebc, features, None), (stylebc, features, 3),
                               (shrunk, features, index), (shrunk, features, mixed), (bc, features, index), (bare, wide, index)):
         np.testing.assert_allclose(MeanPolicy(model)(x, drivers), model.act(x, drivers), rtol=0, atol=1e-5)
+    assert MeanPolicy(stylebc)(features[:0], index[:0]).shape == (0,)  # no vehicle this step
     fixed = MeanPolicy(stylebc, index)  # a fixed set of vehicles: the index given once
     np.testing.assert_allclose(fixed(features), stylebc.act(features, index), rtol=0, atol=1e-5)
     with pytest.raises(UnknownDriverError):

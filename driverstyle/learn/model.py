@@ -653,7 +653,7 @@ class MeanPolicy:
                     index = self.model.checked_index(index, len(obs))
                     weights = self.weights[index]
                     mean = self._run(self.style, x, torch.from_numpy(self.style_bias[index]), self.head) if (weights > 0).any() else None
-                    if not (weights == 1).all():
+                    if mean is None or not (weights == 1).all():
                         target = self._run(self.target, x)
                         mean = target if mean is None else target + torch.from_numpy(weights) * (mean - target)
                 accel = (mean * self.act_std + self.act_mean).numpy().astype(np.float64)
