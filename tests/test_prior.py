@@ -6,12 +6,12 @@ import torch
 
 from driverstyle.generate import generate
 from driverstyle.idm import idm_accel
-from driverstyle.learn.model import IDM_PRIOR_INIT, NumpyPolicy, TrainConfig, idm_prior_accel, load, save
+from driverstyle.learn.model import IDM_PRIOR_INIT, MeanPolicy, TrainConfig, idm_prior_accel, load, save
 from driverstyle.learn.observation import features_from_table
 from driverstyle.learn.train import train
 from driverstyle.types import DriverstyleError
 
-SMALL = dict(epochs=2, shared_sizes=(32, 32), policy_sizes=(16,), seed=0, prior="idm", style_dim=5, history=2)
+SMALL = dict(epochs=2, shared_sizes=(32, 32), policy_sizes=(16,), seed=0, prior="idm", style_dim=5, history=2, shrink_rows=50)
 
 
 @pytest.fixture(scope="module")
@@ -67,7 +67,9 @@ def test_numpy_policy_and_model_file_agree_with_the_prior(model, table, tmp_path
     index = np.arange(40) % len(model.driver_ids)
     index[::5] = -1  # some drivers unknown: the population policy
     expected = model.act(features, index)
-    np.testing.assert_allclose(NumpyPolicy(model, index)(features), expected, atol=1e-4)
+    assert 0 < model.driver_weights.min() < 1  # shrunk drivers: the two policies blended
+    np.testing.assert_allclose(MeanPolicy(model, index)(features), expected, atol=1e-4)
+    np.testing.assert_allclose(MeanPolicy(model)(features, index), expected, atol=1e-4)  # the index per call, as simulate gives it
     save(model, tmp_path / "m.pt")
     np.testing.assert_allclose(load(tmp_path / "m.pt").act(features, index), expected, atol=1e-6)
 
