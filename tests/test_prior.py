@@ -81,3 +81,19 @@ def test_prior_settings_are_checked():
         TrainConfig(prior="gipps")
     with pytest.raises(DriverstyleError, match="residual_bound"):
         TrainConfig(prior="idm", style_dim=5, residual_bound=0.0)
+
+
+def test_closed_loop_of_the_prior_starts_each_driver_from_the_tuned_population(model, table):
+    """With the idm prior the population policy is tuned first and the style policy starts from
+    it with every c = 0 (the population); with steps 0 that start is what comes out."""
+    from driverstyle.learn.finetune import FinetuneConfig, finetune_replay
+
+    tuned = finetune_replay(model, table, config=FinetuneConfig(steps=0, train_shared=True))
+    for name, value in tuned.net.target.state_dict().items():
+        assert torch.equal(tuned.net.style.state_dict()[name], value), name
+    assert not tuned.net.style_table.weight.any()
+    kept = finetune_replay(model, table, config=FinetuneConfig(steps=0, style_from_target=False))
+    assert torch.equal(kept.net.style_table.weight, model.net.style_table.weight)
+    # A few steps: the drivers' IDM parameters move away from the population's, in closed loop.
+    moved = finetune_replay(model, table, config=FinetuneConfig(steps=3, train_shared=True, style_lr=0.05))
+    assert moved.net.style_table.weight.abs().max() > 0

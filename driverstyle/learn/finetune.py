@@ -58,7 +58,9 @@ class FinetuneConfig:
     # at 1e-3 on some seeds of the validation split (3e-4: stable across 3 seeds, as good at best).
     target_lr: float = 3e-4
     style_lr: float = 1e-2  # Adam learning rate of the style vectors C
-    train_shared: bool = False  # also fine-tune θ_style (otherwise only ω_style and C move)
+    # Also fine-tune the shared layers θ: θ_style in the style stage, θ_target in the population
+    # stage (otherwise only the policy layers ω, and C, move).
+    train_shared: bool = False
     # Also fine-tune the style vectors C; None: exactly when the policy has the "idm" prior. For
     # the paper's policy off: the closed-loop error then corrects the policy layers shared by all
     # drivers and C stays as Style BC learned it (Eq. 6, identify), and on a held-out time split
@@ -68,6 +70,9 @@ class FinetuneConfig:
     # Also fine-tune ω_target, the population policy that drives drivers the model does not know,
     # by the same closed-loop objective on every stretch (BC models always are).
     tune_target: bool = True
+    # With the idm prior: tune the population policy first and start the style policy from it
+    # (None: yes; False: the style policy goes on from its one-step training).
+    style_from_target: bool | None = None
     window_rmse: bool = True  # mean of the windows' RMSE (each window counts alike; better on a held-out split than pooled squared errors)
     speed_weight: float = 0.0  # weight of the speed error, m²/(m/s)², next to the spacing error
     nll_weight: float = 0.1  # weight of the one-step β-NLL on the recorded accel (normalised units)
@@ -325,13 +330,17 @@ def finetune_replay(model: StyleBCModel, table: pd.DataFrame, *, config: Finetun
     # Two optimisations, each with its own optimiser and gradient clip: a shared clip lets one
     # policy's large closed-loop gradients starve the other's (measured on the validation split).
     stages = []
+    # With the idm prior the two policies have the same layers (c sets the IDM, it is no input of
+    # ω_style): the population policy is tuned first and the style policy starts from it, so that
+    # each driver's policy is the population's moved by its own IDM parameters.
+    from_target = styled and model.config.prior != "none" and config.style_from_target is not False
     if styled:
         groups = [{"params": net.style.omega() + (list(net.style.shared.parameters()) if config.train_shared else []), "lr": config.lr}]
         if config.tune_styles or (config.tune_styles is None and model.config.prior != "none"):
             groups.append({"params": list(net.style_table.parameters()), "lr": config.style_lr})
         stages.append(("fine-tune style policy", groups, style_loss))
     if tune_target:
-        stages.append(("fine-tune population policy", [{"params": net.target.omega(), "lr": config.target_lr}], target_loss))
+        stages.insert(0 if from_target else len(stages), ("fine-tune population policy", [{"params": net.target.omega() + (list(net.target.shared.parameters()) if config.train_shared else []), "lr": config.target_lr}], target_loss))
 
     def after(step: int) -> None:
         if on_step is not None:
@@ -341,6 +350,10 @@ def finetune_replay(model: StyleBCModel, table: pd.DataFrame, *, config: Finetun
 
     try:
         for label, groups, loss_of in stages:
+            if from_target and loss_of is style_loss:
+                with torch.no_grad():
+                    net.style.load_state_dict(net.target.state_dict())
+                    net.style_table.weight.zero_()  # every driver starts as the population
             for p in net.parameters():
                 p.requires_grad_(False)
             for g in groups:

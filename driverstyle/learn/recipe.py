@@ -9,18 +9,27 @@ drives. For them (:func:`default_config`, :data:`REAL_FINETUNE`):
   learned residual, each driver's style vector its IDM parameters' log-ratios to the population's;
 - the observation carries :data:`REAL_HISTORY` previous rows (1 s at 0.1 s);
 - a short one-step stage (:data:`REAL_EPOCHS`) starts the policy, which then learns in closed loop
-  by the differentiable leader replay of :mod:`driverstyle.learn.finetune`: the style policy with
-  its shared layers and the drivers' vectors (per-driver calibration of the IDM part and the
-  residual at once), and the population policy, which drives drivers the model does not know;
+  by the differentiable leader replay of :mod:`driverstyle.learn.finetune`, all its layers: first
+  the population policy (which drives drivers the model does not know), then the style policy
+  starting from it with every driver at c = 0, each driver's IDM parameters fitted with it;
 - each driver's action shrinks towards the population's by its amount of data.
 
-These settings were chosen on validation splits of the NGSIM I-80 file in data/ (the first 70 %
-of each pair split again in time: the first 57 % of it to train, the remaining 30 % of the pair
-to validate, the same horizon as the test's; and the first 70 % / rest of it), never on its test
-part. Median spacing RMSE on the first split (2 seeds): Style BC as the paper has it 2.04, 1.95 m
-(its population policy 2.33 m), the physics-informed policy 1.85, 1.88 m (population 2.02,
-1.95 m); per-driver calibrated IDM 2.56 m, one pooled IDM 2.75 m. More one-step epochs (15, 40)
-left it worse (1.98, 2.15 m), as did keeping θ_style fixed in closed loop (2.03 m).
+These settings were chosen on validation splits of the NGSIM I-80 file in data/, never on its
+test part: the first 70 % of each pair (the benchmark's training part) split again in time, the
+first 57 % of it to train and the rest (40–70 % of the pair, the test's horizon) to validate; and,
+for little data, the first 70 % of it cut to 14 s to train, the rest to validate. Median spacing
+RMSE over drivers, by the torch leader replay (seeds 0 / 1):
+
+- per-driver calibrated IDM 2.56 m, one pooled IDM 2.75 m;
+- Style BC as the paper has it (the previous default: history 10, 40 epochs, ω fine-tuned):
+  2.04 / 1.95 m, its population policy 2.33 / 2.33 m;
+- idm prior, ω and C fine-tuned after 40 epochs: 2.22 m; after 15 epochs with θ_style too: 1.98 m;
+  after 5: 1.85 / 1.88 m (population 2.02 / 1.95 m), θ_style fixed: 2.03 m;
+- θ_target tuned in closed loop too (the default): population 1.75 / 1.69 m, Style BC 1.82 /
+  1.88 m. Fitting each driver's IDM parameters on top of the tuned population did not pay at
+  this horizon: c alone 1.86 m, an L2 on c (0.3, 1.0) 1.82 m, the style stage at lr 1e-3 1.89 m;
+- with 14 s per driver: Style BC 1.58 m, its population policy 1.58 m (the previous default 1.60
+  m, population 1.79 m).
 """
 
 from __future__ import annotations
@@ -38,13 +47,15 @@ from driverstyle.segments import replay_segments
 SIMULATED_SOURCES: frozenset[str] = frozenset({"sumo", "highway-env"})
 REAL_HISTORY = 10  # rows of observation history for real drivers (1 s at 0.1 s)
 # Shrinkage of real drivers' actions towards the population policy (TrainConfig.shrink_rows): a
-# driver of n rows moves n / (n + 100) of the way from the population policy to its own. On the
-# validation split it was as good as none with 15–50 s per driver and better with 14 s (n0 of
-# 0, 50, 100, 200 rows tried, 2 seeds each).
-REAL_SHRINK_ROWS = 100
+# driver of n rows moves n / (n + 300) of the way from the population policy to its own. With the
+# idm prior, median spacing RMSE (seeds 0, 1) on the split above: 100 rows 1.91 / 1.88 m, 300
+# 1.91 / 1.79 m, 600 1.90 / 1.89 m; with 14 s per driver (the first split's training part cut
+# to 14 s) 1.75 / 1.65 m, 1.60 / 1.47 m, 1.58 / 1.46 m, the population policy alone 1.72 / 1.57 m.
+REAL_SHRINK_ROWS = 300
 REAL_EPOCHS = 5  # one-step epochs before the closed loop, with the idm prior (15 and 40 validated worse)
-#: The closed-loop stage for real drivers with the idm prior: 60 steps, θ_style trained too.
-REAL_FINETUNE = {"steps": 60, "train_shared": True}
+#: The closed-loop stage for real drivers with the idm prior: 60 steps at lr 3e-4 (1e-3 for the
+#: style stage validated worse), θ trained too.
+REAL_FINETUNE = {"steps": 60, "train_shared": True, "lr": 3e-4}
 
 
 def is_real(table: pd.DataFrame) -> bool:
