@@ -25,11 +25,12 @@ RMSE over drivers, by the torch leader replay (seeds 0 / 1):
   2.04 / 1.95 m, its population policy 2.33 / 2.33 m;
 - idm prior, ω and C fine-tuned after 40 epochs: 2.22 m; after 15 epochs with θ_style too: 1.98 m;
   after 5: 1.85 / 1.88 m (population 2.02 / 1.95 m), θ_style fixed: 2.03 m;
-- θ_target tuned in closed loop too (the default): population 1.75 / 1.69 m, Style BC 1.82 /
-  1.88 m. Fitting each driver's IDM parameters on top of the tuned population did not pay at
-  this horizon: c alone 1.86 m, an L2 on c (0.3, 1.0) 1.82 m, the style stage at lr 1e-3 1.89 m;
-- with 14 s per driver: Style BC 1.58 m, its population policy 1.58 m (the previous default 1.60
-  m, population 1.79 m).
+- θ_target tuned in closed loop too: population 1.75 / 1.69 m, Style BC 1.82 / 1.88 m with
+  shrink_rows 300. Each driver's IDM parameters fitted on top of the tuned population paid
+  little at this horizon (c alone 1.86 m, an L2 on c of 0.3 or 1.0 1.82 m, the style stage at lr
+  1e-3 1.89 m), so the default shrinks them harder (below): Style BC 1.74 / 1.72 m;
+- with 14 s per driver: Style BC 1.55 / 1.55 m, its population policy 1.58 / 1.59 m (the
+  previous default 1.60 m, population 1.79 m).
 """
 
 from __future__ import annotations
@@ -47,11 +48,12 @@ from driverstyle.segments import replay_segments
 SIMULATED_SOURCES: frozenset[str] = frozenset({"sumo", "highway-env"})
 REAL_HISTORY = 10  # rows of observation history for real drivers (1 s at 0.1 s)
 # Shrinkage of real drivers' actions towards the population policy (TrainConfig.shrink_rows): a
-# driver of n rows moves n / (n + 300) of the way from the population policy to its own. With the
-# idm prior, median spacing RMSE (seeds 0, 1) on the split above: 100 rows 1.91 / 1.88 m, 300
-# 1.91 / 1.79 m, 600 1.90 / 1.89 m; with 14 s per driver (the first split's training part cut
-# to 14 s) 1.75 / 1.65 m, 1.60 / 1.47 m, 1.58 / 1.46 m, the population policy alone 1.72 / 1.57 m.
-REAL_SHRINK_ROWS = 300
+# driver of n rows moves n / (n + 3000) of the way from the population policy to its own, half
+# way with 5 minutes of data at 0.1 s. With the final settings, median spacing RMSE (seeds 0 / 1)
+# on the test-horizon split: 100 rows 1.88 m, 300 1.82 / 1.88, 1000 1.76, 3000 1.74 / 1.72 (the
+# population policy 1.75 / 1.69); with 14 s per driver: 100 1.52, 300 1.58 / 1.47, 1000 1.59,
+# 3000 1.55 / 1.55 (population 1.58 / 1.59). 3000 has the lowest mean over the two splits.
+REAL_SHRINK_ROWS = 3000
 REAL_EPOCHS = 5  # one-step epochs before the closed loop, with the idm prior (15 and 40 validated worse)
 #: The closed-loop stage for real drivers with the idm prior: 60 steps at lr 3e-4 (1e-3 for the
 #: style stage validated worse), θ trained too.
