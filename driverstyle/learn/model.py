@@ -105,7 +105,7 @@ class TrainConfig:
         if self.prior not in PRIORS:
             bad.append(f"prior={self.prior!r} (choose {' or '.join(PRIORS)})")
         elif self.prior == "idm" and self.style_dim != len(IDM_PRIOR_INIT):
-            bad.append(f"style_dim={self.style_dim!r} with prior 'idm' (its style vector is the {len(IDM_PRIOR_INIT)} IDM parameters' log-ratios: use style_dim={len(IDM_PRIOR_INIT)})")
+            bad.append(f"style_dim={self.style_dim!r} with prior 'idm' (its style vector is the {len(IDM_PRIOR_INIT)} IDM parameters' log-ratios: use style_dim={len(IDM_PRIOR_INIT)}, or prior 'none' for the paper's network)")
         if not (self.residual_bound > 0 and self.prior_bound > 0):
             bad.append(f"residual_bound={self.residual_bound!r} prior_bound={self.prior_bound!r} (both must be positive)")
         if not self.log_std_min < self.log_std_max:
