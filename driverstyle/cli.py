@@ -116,7 +116,6 @@ def _cmd_train(args) -> int:
     from driverstyle.types import DriverstyleError
 
     from driverstyle.learn.model import ADVERSARIAL_ALGOS, STYLED_ALGOS, TrainConfig, save
-    from driverstyle.learn.train import train
     from driverstyle.table import read_table
 
     out = Path(args.out)

@@ -210,7 +210,7 @@ def test_the_shipped_example_grid_loads():
 
 @pytest.mark.slow
 def test_ray_backend_on_a_local_instance_gives_the_local_tables(tmp_path, monkeypatch):
-    pytest.importorskip("ray", reason="the ray extra is not installed (pip install 'driverstyle[ray]')")
+    import ray  # noqa: F401 - the README's test command installs the ray extra: no skip without it
 
     # Defined here, not at module level: Ray's workers import driverstyle but not this test file,
     # so the job travels by value with its task.
@@ -236,7 +236,7 @@ def test_ray_backend_on_a_local_instance_gives_the_local_tables(tmp_path, monkey
 def test_ray_timeout_counts_from_a_runs_start_not_its_submission(tmp_path, monkeypatch):
     """Three 1.5-s runs on one Ray CPU wait in Ray's queue; a 3-s timeout must not kill them,
     and still kills a run that overruns it once started."""
-    ray = pytest.importorskip("ray", reason="the ray extra is not installed (pip install 'driverstyle[ray]')")
+    import ray  # the README's test command installs the ray extra
 
     def sleepy(params, scenario):  # by value to the Ray worker (see above)
         import time as clock

@@ -160,13 +160,15 @@ def idm_prior_accel(speed, gap, relative_speed, log_params, *, max_decel: float)
 class IDMPrior(nn.Module):
     """The "idm" prior: the population's IDM parameters; for a style policy, a style vector c is
     the driver's log-ratios of them (v0, T, s0, a, b), each bounded by ``prior_bound`` (tanh),
-    so that c = 0 is the population and ``identify`` compares drivers by their IDM. It keeps a copy of the normalisation of the inputs it reads (speed, gap, relative speed) and
-    of the action, so that it works on the networks' normalised units."""
+    so that c = 0 is the population and ``identify`` compares drivers by their IDM. It keeps a
+    copy of the normalisation of the inputs it reads (speed, gap, relative speed) and of the
+    action (set by :meth:`StyleBCNet.set_normalisation`, saved with its weights), so that it
+    works on the networks' normalised units."""
 
     def __init__(self, *, config: TrainConfig, styled: bool):
         super().__init__()
         self.log_params = nn.Parameter(torch.log(torch.tensor(IDM_PRIOR_INIT)))
-        self.styled = styled
+        self.per_driver = styled  # a style policy's prior: c moves the parameters
         self.bound, self.max_decel = config.prior_bound, config.max_decel
         self.register_buffer("obs_mean", torch.zeros(3))
         self.register_buffer("obs_std", torch.ones(3))
@@ -175,7 +177,7 @@ class IDMPrior(nn.Module):
 
     def driver_log_params(self, c: torch.Tensor | None) -> torch.Tensor:
         """Log IDM parameters, (5,) for the population or (n, 5) for style vectors ``c``."""
-        if c is None or not self.styled:
+        if c is None or not self.per_driver:
             return self.log_params
         return self.log_params + self.bound * torch.tanh(c / self.bound)
 

@@ -37,7 +37,6 @@ from __future__ import annotations
 
 import os
 import re
-import tempfile
 from collections import deque
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
@@ -343,7 +342,7 @@ class NetworkSim:
         self._results = results = lib.vehicle.getAllSubscriptionResults()
         # Each lane's vehicles, upstream first: a vehicle's leader on its lane is the next one.
         flat: list[str] = []
-        codes, ends = [], []
+        codes = []
         for lane_id, r in lib.lane.getAllSubscriptionResults().items():
             on_lane = r[self._lane_vehicles_key]
             if on_lane:
