@@ -264,6 +264,13 @@ def _one_line(exc: BaseException) -> str:
 
 def _execute(run: Run, folder: Path) -> None:
     """The body of a run's own process (local backend): :func:`_perform`, errors to error.json."""
+    import torch
+
+    # A forked child inherits the parent's OpenMP state but not its threads: after the parent ran
+    # torch on 2 threads, the child's first parallel matmul waited forever at GNU libgomp's team
+    # barrier (seen in the test suite, inside MKL's sgemm). One thread per run process: the runs
+    # are the parallelism.
+    torch.set_num_threads(1)
     try:
         _perform(run, folder)
     except BaseException as exc:  # noqa: BLE001 - everything a run does wrong is its error

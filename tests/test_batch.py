@@ -70,6 +70,33 @@ def test_a_run_over_its_timeout_is_killed_and_failed(tmp_path, monkeypatch):
     assert summary.loc[0, "status"] == "failed" and "timed out" in summary.loc[0, "error"]
 
 
+def torch_table(params, scenario):
+    """tiny_table after a matmul large enough for torch to run it on several threads."""
+    import torch
+
+    a = torch.ones(256, 256)
+    assert float((a @ a)[0, 0]) == 256.0
+    return tiny_table(params, scenario)
+
+
+def test_a_run_process_can_use_torch_after_the_parent_did_on_two_threads(tmp_path, monkeypatch):
+    # A forked child inherits GNU OpenMP's state without its threads; its first parallel matmul
+    # used to wait forever (the local backend forks every run).
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        a = torch.ones(256, 256)
+        for _ in range(5):
+            a @ a
+        monkeypatch.setitem(batch.JOBS, "generate", a_job(torch_table))
+        out = batch.run_batch(grid(tmp_path, seeds="[0, 1]"), tmp_path / "out", workers=2, timeout=60.0, progress=False)
+    finally:
+        torch.set_num_threads(threads)
+    assert (out["status"] == "complete").all(), out["error"].tolist()
+
+
 def test_one_worker_two_workers_same_tables_and_resume_skips_complete_runs(tmp_path):
     path = grid(tmp_path, extra="background_count = [20, 30]")
     one = batch.run_batch(path, tmp_path / "one", workers=1, progress=False)
