@@ -105,7 +105,11 @@ class DriveResult:
 
 
 def _label(rows: pd.DataFrame, who: dict[str, str], model, k: int, scenario: str, seed: int) -> pd.DataFrame:
-    rows.insert(0, "episode_id", [f"{who[v]}/ep{k:03d}/{v}" for v in rows["vehicle"]])
+    # A background vehicle's episode names the simulation's ego driver too: with more controlled
+    # vehicles than drivers, a driver drives vehicles of several drivers' simulations, whose
+    # vehicle ids can coincide.
+    ego = who["ego"]
+    rows.insert(0, "episode_id", [f"{who[v]}/ep{k:03d}/{v}" if v == "ego" else f"{who[v]}/ep{k:03d}/{ego}:{v}" for v in rows["vehicle"]])
     rows.insert(0, "driver_id", [who[v] for v in rows["vehicle"]])
     rows["style"] = [model.driver_styles.get(who[v]) or "" for v in rows["vehicle"]]
     rows["source"] = "sumo"

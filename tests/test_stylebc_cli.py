@@ -170,3 +170,15 @@ def test_a_model_whose_dt_cannot_be_matched_is_refused(trained, capsys, tmp_path
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "0.2" in err[0] and "0.1" in err[0]
     assert main(["drive", str(model), "--all", "--out", str(tmp_path / "r.parquet")]) == 2
+
+
+def test_drive_gives_every_controlled_vehicle_of_every_simulation_its_own_episode(trained):
+    # Three drivers, five vehicles per simulation: the drivers cycle, so each drives background
+    # vehicles in the other drivers' simulations too, and none of those episodes may merge.
+    folder, _, model = trained
+    out = folder / "all_many.parquet"
+    assert main(["drive", str(model), "--all", "--episodes", "1", "--duration", "2",
+                 "--controlled", "5", "--out", str(out), "--quiet"]) == 0
+    rollouts = pd.read_parquet(out)
+    assert rollouts["episode_id"].nunique() == 3 * 5
+    assert (rollouts.groupby("episode_id")["t"].apply(lambda t: t.is_unique)).all()
