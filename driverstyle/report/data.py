@@ -8,7 +8,6 @@ figure (``file`` beside the page, ``caption``), a text or a warning.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import sys
@@ -20,6 +19,7 @@ import numpy as np
 import pandas as pd
 
 from driverstyle.report import figures
+from driverstyle.table import file_sha256
 from driverstyle.types import DriverstyleError
 
 STAT_COLUMNS = ("episodes", "avg_speed", "mean_gap", "total_distance", "collisions")
@@ -82,14 +82,6 @@ def _warning(text: str) -> dict:
 # --------------------------------------------------------------------------------------------
 # Inputs
 # --------------------------------------------------------------------------------------------
-
-
-def file_sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
 
 
 def need_file(path: Path, what: str) -> Path:
