@@ -47,6 +47,12 @@ def time_split(table: pd.DataFrame, share: float = 0.7) -> tuple[pd.DataFrame, p
     return table[first].reset_index(drop=True), table[~first].reset_index(drop=True)
 
 
+def first_seconds(table: pd.DataFrame, seconds: float) -> pd.DataFrame:
+    """Every episode cut to its first ``seconds``."""
+    start = table.groupby("episode_id")["t"].transform("min")
+    return table[table["t"] < start + seconds - 1e-9].reset_index(drop=True)
+
+
 def replayed(table: pd.DataFrame, **how) -> pd.DataFrame:
     return replay_metrics(leader_replay(table, progress=False, **how))
 
@@ -141,8 +147,7 @@ def main() -> None:
     if "T" in protocols:
         protocol_t(table, "T", timings)
     if "short" in protocols:
-        start = table.groupby("episode_id")["t"].transform("min")
-        protocol_t(table[table["t"] < start + 20.0 - 1e-9], "short (first 20 s)", timings)
+        protocol_t(first_seconds(table, 20.0), "short (first 20 s)", timings)
     if "N" in protocols:
         protocol_n(table, args.folds, timings)
     t0 = time.perf_counter()

@@ -31,6 +31,22 @@ RMSE over drivers, by the torch leader replay (seeds 0 / 1):
   1e-3 1.89 m), so the default shrinks them harder (below): Style BC 1.74 / 1.72 m;
 - with 14 s per driver: Style BC 1.55 / 1.55 m, its population policy 1.58 / 1.59 m (the
   previous default 1.60 m, population 1.79 m).
+
+Tried since on the test-horizon split, none better than these settings (population policy,
+seeds 0 / 1, against 1.75 / 1.69 m): 150 closed-loop steps 1.77 / 1.79 m; 40-s windows 1.75 /
+1.70 m; a speed term of weight 1 in the closed-loop loss 1.73 / 1.75 m; 2 one-step epochs 1.88 /
+2.01 m, 9 epochs 1.81 / 1.72 m (on half the training rows 10 epochs were worse than 5 too: the
+stage is counted in passes, not updates); history 5 or 20 rows 1.96 and 2.03 m (seed 0); and on
+new drivers (5 folds by driver of the training part, another permutation than the benchmark's,
+fold 0, whole training part replayed) 60-s windows 3.49 m against 3.32 m. A mean over 3 seeds'
+policies was 2 % better than one seed on average (1.70 m against 1.69–1.76 m), not worth three
+times the training and the simulation cost. Per-driver parameters fitted on top of the population
+overfit in time: each driver's five IDM parameters fitted by differential evolution on its whole
+training rows in closed loop (every weight fixed) cut its training error from 1.94 to 0.54 m
+median but gave 2.68 m on the later rows, the time gap alone 2.02 m, and its calibrated IDM's
+parameter ratios 4.72 m. ``benchmarks/real_drivers_validation.py`` gives the splits' figures,
+the settings by ``--set``/``--finetune`` and the five-parameter fit by ``--fit-styles`` (the
+half-rows, ensemble, time-gap and IDM-ratio variants came from scratch versions of it).
 """
 
 from __future__ import annotations
