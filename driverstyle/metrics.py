@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
+from driverstyle.table import validate_table
 from driverstyle.types import TableError
 
 STAT_KEYS = ("avg_speed", "mean_gap", "total_distance")
@@ -20,6 +21,10 @@ def episode_stats(table: pd.DataFrame) -> pd.DataFrame:
     - ``collision`` (bool): the episode ended in a collision (``collision`` column, or a zero
       gap when the table has no such column).
     """
+    return _episode_stats(validate_table(table, "the table given to episode_stats()"))
+
+
+def _episode_stats(table: pd.DataFrame) -> pd.DataFrame:
     grouped = table.groupby("episode_id", sort=False)
     first = grouped.first()
     last = grouped.last()
@@ -56,7 +61,7 @@ def group_stats(table: pd.DataFrame, by: str = "style") -> list[dict]:
     if by not in ("style", "driver"):
         raise TableError(f"cannot group by {by!r}; valid: style, driver")
     column = "driver_id" if by == "driver" else "style"
-    eps = episode_stats(table)
+    eps = _episode_stats(validate_table(table, "the table given to group_stats()"))
     if column == "style" and eps["style"].isna().all():
         raise TableError("the table has no 'style' column; use --by driver")
     rows = []

@@ -20,6 +20,7 @@ from driverstyle.scenario import load_scenario
 from driverstyle.segments import Segment, replay_segments, row_errors
 from driverstyle.sim.base import run_episode
 from driverstyle.sim.sumo import SumoSim
+from driverstyle.table import validate_table
 from driverstyle.types import POLICY_VTYPE_IDM, DriverstyleError, IDMParams
 
 REPLAY_SCENARIO = "leader_replay"
@@ -40,6 +41,7 @@ def leader_replay(
     (recorded), ``collision`` (the row is at or after the follower's collision). Every row of a
     stretch but its first (the given initial state) is returned, as :mod:`driverstyle.segments`
     scores them."""
+    table = validate_table(table, "the table given to leader_replay()")  # the CLI's checks, for Python callers too
     if (model is None) == (idm is None):
         raise DriverstyleError("leader replay needs either a model or IDM parameters per driver")
     segments = replay_segments(table)

@@ -69,11 +69,10 @@ def test_calibration_recovers_known_parameters_and_its_vtypes_reproduce_the_stat
                 state = sim.reset(spec)
                 libsumo.vehicle.setType("ego", f"driver_{d.driver_id}")
                 for _ in range(len(leader) - 1):
-                    rows.append((d.driver_id, k, state.t, state.position[0], state.speed[0], state.gap[0]))
+                    rows.append((d.driver_id, k, state.t, state.position[0], state.speed[0], state.gap[0], state.leader_speed[0]))
                     state = sim.step()
-    replayed = pd.DataFrame(rows, columns=["driver_id", "k", "t", "position", "speed", "gap"])
-    replayed = replayed.assign(episode_id=replayed["driver_id"] + "/" + replayed["k"].astype(str), lane=0, accel=0.0,
-                               leader_speed=0.0)
+    replayed = pd.DataFrame(rows, columns=["driver_id", "k", "t", "position", "speed", "gap", "leader_speed"])
+    replayed = replayed.assign(episode_id=replayed["driver_id"] + "/" + replayed["k"].astype(str), lane=0, accel=0.0)
     ours = episode_stats(replayed).set_index("episode_id")
     theirs = episode_stats(demos).set_index("episode_id")
     for key in ("avg_speed", "mean_gap", "total_distance"):

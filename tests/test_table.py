@@ -94,7 +94,10 @@ def _entry_points():
     from driverstyle.identify import identify
     from driverstyle.learn.finetune import finetune_replay
     from driverstyle.learn.gail import train_adversarial
+    from driverstyle.learn.profile import profile
     from driverstyle.learn.train import train
+    from driverstyle.metrics import episode_stats, group_stats
+    from driverstyle.replay import leader_replay
 
     return {
         "train": lambda t: train(t, progress=False),
@@ -103,10 +106,15 @@ def _entry_points():
         "calibrate": lambda t: calibrate(t, progress=False),
         "evaluate": lambda t: evaluate("model.pt", t, progress=False),
         "identify": lambda t: identify(None, t),
+        "profile": lambda t: profile(None, t),
+        "leader_replay": lambda t: leader_replay(t, model=None, progress=False),
+        "episode_stats": episode_stats,
+        "group_stats": lambda t: group_stats(t, by="driver"),
     }
 
 
-@pytest.mark.parametrize("name", ["train", "train_adversarial", "finetune_replay", "calibrate", "evaluate", "identify"])
+@pytest.mark.parametrize("name", ["train", "train_adversarial", "finetune_replay", "calibrate", "evaluate", "identify",
+                                  "profile", "leader_replay", "episode_stats", "group_stats"])
 @pytest.mark.parametrize(
     "change, words",
     [

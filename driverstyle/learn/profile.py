@@ -24,6 +24,7 @@ from driverstyle.learn.model import StyleBCModel, beta_nll
 from driverstyle.learn.observation import features_from_table
 from driverstyle.learn.train import driver_styles_of, driver_weights
 from driverstyle.segments import replay_segments
+from driverstyle.table import validate_table
 from driverstyle.types import DriverstyleError
 
 __all__ = ["ProfileConfig", "ProfileResult", "profile"]
@@ -51,6 +52,7 @@ class ProfileResult:
 
 def profile(model: StyleBCModel, table: pd.DataFrame, *, config: ProfileConfig | None = None, progress: bool = False) -> ProfileResult:
     """Fit one style vector per driver of ``table`` (validated) that ``model`` does not know."""
+    table = validate_table(table, "the table given to profile()")  # the CLI's checks, for Python callers too
     config = config if config is not None else ProfileConfig()
     if model.algo != "stylebc":
         raise DriverstyleError(f"profile needs a Style BC model (this one is {model.algo}): train it with `driverstyle train TABLE` (--algo stylebc)")
