@@ -272,6 +272,13 @@ def test_unsupervised_styles_recover_the_true_grouping():
         assert chosen.count(model.driver_rows[i]) == max(chosen.count(r) for r in set(chosen))
 
 
+def test_more_styles_than_episodes_is_refused_with_the_largest_valid_count():
+    table = idm_table(drivers_per_style=1, episodes=1, steps=50, seed=0)  # one episode per style
+    n_episodes = table["episode_id"].nunique()
+    with pytest.raises(DriverstyleError, match=f"more than the table's {n_episodes} episodes: give at most {n_episodes}"):
+        train(table, n_styles=n_episodes + 1, progress=False)
+
+
 def test_same_seed_same_model_bit_for_bit(demos):
     config = TrainConfig(epochs=3, warmup_epochs=1, reselect_epochs=1, restarts=2)
     for kwargs in ({}, {"n_styles": 3}):

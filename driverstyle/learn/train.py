@@ -272,6 +272,9 @@ def train(table: pd.DataFrame, *, algo: str = "stylebc", n_styles: int | None = 
     if n_styles is not None and config.warmup_epochs >= config.epochs:
         raise DriverstyleError(f"n_styles needs warmup_epochs ({config.warmup_epochs}) below epochs ({config.epochs})")
     data = TrainingData.from_table(table, history=config.history)
+    if n_styles is not None and n_styles > len(data.episode_keys):
+        # Each style vector is chosen by at least one episode; more vectors than episodes stay untrained.
+        raise DriverstyleError(f"n_styles={n_styles} is more than the table's {len(data.episode_keys)} episodes: give at most {len(data.episode_keys)}")
     # Eq. 6's re-selection is a local search: independent runs, keep the most likely grouping.
     runs = config.restarts if n_styles is not None and n_styles < len(data.episode_keys) else 1
     fits = [
