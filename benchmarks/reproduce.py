@@ -135,6 +135,8 @@ def main() -> None:
     ap.add_argument("--env-steps", type=int, default=ENV_STEPS, help="gail, infogail: environment-step budget each")
     ap.add_argument("--adversarial-seed", type=int, default=0, help="gail, infogail: seed of their traffic, codes and action noise")
     ap.add_argument("--quick", action="store_true", help="3 rollouts per driver, skip the unsupervised run")
+    ap.add_argument("--prior", choices=("none", "idm"), default="none",
+                    help="stylebc, bc: the paper's network (none, default) or the physics-informed policy (idm)")
     args = ap.parse_args()
     algos = list(dict.fromkeys(a.strip() for a in args.algos.split(",") if a.strip()))  # in order, once each
     unknown = [a for a in algos if a not in ALGOS]
@@ -145,7 +147,8 @@ def main() -> None:
     demos = generate(drivers_per_style=4, episodes=5, duration=20.0, seed=0, progress=False).table
     ep_number = demos["episode_id"].str.extract(r"ep(\d+)$")[0].astype(int)
     fit, held = demos[ep_number < 4], demos[ep_number == 4]
-    config = TrainConfig(seed=0) if args.epochs is None else TrainConfig(seed=0, epochs=args.epochs)
+    prior = {"prior": "idm", "style_dim": 5} if args.prior == "idm" else {}
+    config = TrainConfig(seed=0, **prior) if args.epochs is None else TrainConfig(seed=0, epochs=args.epochs, **prior)
 
     models, runs, env_steps = {}, {a: [] for a in algos}, dict.fromkeys(algos, 0)
     table_algos = [a for a in algos if a in TABLE_ALGOS]
