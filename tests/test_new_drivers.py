@@ -109,11 +109,16 @@ def test_real_tables_learn_with_history_and_closed_loop_by_default(known):
     small = {k: v for k, v in SMALL.items() if k != "style_dim"}
     config = default_config(real, **small)
     # Real drivers: the physics-informed policy (its style vector the 5 IDM log-ratios), history,
-    # and the closed loop with θ_style; the given fields win; simulated tables keep the paper's.
+    # and the closed loop with θ_style; the given fields win. Simulated tables: the same policy
+    # (it keeps a style's gap-speed relation at every speed), no history, the paper's epochs; the
+    # paper's network for Eq. 6's discrete styles and when asked for.
     assert (config.prior, config.style_dim, config.history, config.epochs) == ("idm", 5, REAL_HISTORY, SMALL["epochs"])
     assert default_config(real, algo="stylebc", n_styles=2).prior == "none"
-    assert default_config(known).prior == "none" and default_config(known).history == 0
-    assert default_finetune_config(real, config).train_shared and not default_finetune_config(known, default_config(known)).train_shared
+    simulated = default_config(known)
+    assert (simulated.prior, simulated.style_dim, simulated.history, simulated.epochs) == ("idm", 5, 0, TrainConfig().epochs)
+    assert default_config(known, n_styles=3).prior == "none" and default_config(known, prior="none").style_dim == TrainConfig().style_dim
+    assert default_finetune_config(real, config).train_shared
+    assert not default_finetune_config(known, default_config(known, prior="none")).train_shared
     model = learn(real, config=config, finetune_config=FinetuneConfig(steps=2), progress=False)
     assert model.config.history == REAL_HISTORY and model.finetune_config is not None
     assert learn(known, config=TrainConfig(**SMALL), progress=False).finetune_config is None

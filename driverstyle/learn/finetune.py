@@ -79,7 +79,9 @@ class FinetuneConfig:
     windows_per_step: int = 1024
     # Windows unrolled at once inside a step; their gradients add up to the step's (the same
     # objective): it bounds the memory of backpropagation through time, ~1 MB per window of 20 s.
-    chunk_windows: int = 256
+    # 256 made NGSIM I-80's default train about 1.9× slower than one chunk of its 1,002 windows (a
+    # step of small chunks pays torch's per-operation cost more often); 512 as fast as 1,024.
+    chunk_windows: int = 512
     window_rmse: bool = True  # mean of the windows' RMSE (each window counts alike; better on a held-out split than pooled squared errors)
     speed_weight: float = 0.0  # weight of the speed error, m²/(m/s)², next to the spacing error
     nll_weight: float = 0.1  # weight of the one-step β-NLL on the recorded accel (normalised units)

@@ -1,9 +1,23 @@
 """The default way to learn a table: what ``driverstyle train TABLE`` does without flags.
 
+Style BC and BC with one vector per driver use the physics-informed policy (``prior="idm"``:
+the IDM's acceleration plus a bounded learned residual, each driver's style vector its IDM
+parameters' log-ratios to the population's) for every table, simulated or real; ``--prior none``
+gives the paper's network, and Eq. 6's discrete styles (``--styles N``) keep it. On the built-in
+styles (simulated IDM experts, ``benchmarks/reproduce.py --quick [--prior none]``: 4 drivers per
+style, 4 episodes to train, rollouts on fresh traffic) the prior reproduced each driver better
+(median relative error of avg_speed / mean_gap / total distance 0.1 / 0.4 / 0.1 % against 0.4 /
+1.4 / 0.4 % for the paper's network, driver identity 92 % against 83 %, held-out open-loop RMSE
+0.157 against 0.154 m/s²); and its equilibrium gap holds at speeds the demonstrations never
+visit (20–27 m/s in ``car_following``): in ``traffic``'s dense platoons behind 10, 20 and 30 m/s
+heads the styles kept the order of their time headways (aggressive 0.89 / 0.98 / 1.18 s below
+conservative 1.76 / 2.24 / 3.01 s), where the paper's network closed every style to the same
+0.5 s behind a 10 m/s head (issue 19 §5).
+
 Simulated demonstrations (``source`` sumo or highway-env: IDM experts, noiseless one-step
-accelerations) learn by Style BC as the paper has it. Real drivers (any other source, or none)
-are noisy and react with delay, and a policy that only fits one-step accelerations drifts when it
-drives. For them (:func:`default_config`, :data:`REAL_FINETUNE`):
+accelerations) otherwise learn by Style BC as the paper has it. Real drivers (any other source, or
+none) are noisy and react with delay, and a policy that only fits one-step accelerations drifts
+when it drives. For them (:func:`default_config`, :data:`REAL_FINETUNE`):
 
 - the policy is physics-informed (``prior="idm"``): the IDM's acceleration plus a bounded
   learned residual, each driver's style vector its IDM parameters' log-ratios to the population's;
@@ -84,15 +98,17 @@ def is_real(table: pd.DataFrame) -> bool:
 
 
 def default_config(table: pd.DataFrame, *, algo: str = "stylebc", n_styles: int | None = None, **given) -> TrainConfig:
-    """The training configuration ``train`` uses for ``table``: the module's real-driver settings
-    when the table is real (the physics-informed policy for stylebc and bc with one vector per
-    driver), TrainConfig's defaults otherwise; ``given`` fields (e.g. ``epochs``, ``prior``) win.
+    """The training configuration ``train`` uses for ``table``: the physics-informed policy for
+    stylebc and bc with one vector per driver, the module's real-driver settings when the table is
+    real, TrainConfig's defaults otherwise; ``given`` fields (e.g. ``epochs``, ``prior``) win.
     A given ``prior="idm"`` brings ``style_dim`` 5 with it unless that is given too."""
     values: dict = {}
+    if algo in TABLE_ALGOS and n_styles is None:
+        values.update(prior="idm")  # simulated drivers too: see the module's docstring
     if is_real(table):
         values.update(history=REAL_HISTORY, shrink_rows=REAL_SHRINK_ROWS)
         if algo in TABLE_ALGOS and n_styles is None:
-            values.update(prior="idm", epochs=REAL_EPOCHS)
+            values.update(epochs=REAL_EPOCHS)
     values.update(given)
     if values.get("prior") == "idm" and "style_dim" not in given:
         values["style_dim"] = len(IDM_PRIOR_INIT)
