@@ -50,9 +50,10 @@ ARTIFACTS = Path(os.environ.get("DRIVERSTYLE_ARTIFACTS", "/work/artifacts"))
 NGSIM = HERE.parent / "data" / "ngsim_i80_0400_0415_pairs.parquet"
 
 
-def ngsim_drivers(out: Path, model: str | None, profiles: str | None) -> tuple[Path, Path]:
+def ngsim_drivers(out: Path, model: str | None, profiles: str | None, *, need: tuple[str, ...] = ("model", "profiles")) -> tuple[Path, Path]:
     """The learned model and calibrated profiles of the NGSIM drivers: as given, else the shared
-    artefacts, else the default ``train``/``calibrate`` of data/'s NGSIM file, made into ``out`` once."""
+    artefacts, else the default ``train``/``calibrate`` of data/'s NGSIM file, made into ``out``
+    once (only those in ``need``)."""
     from driverstyle.calibrate import calibrate, write_profiles
     from driverstyle.importers import import_ngsim
     from driverstyle.learn.model import save
@@ -60,11 +61,12 @@ def ngsim_drivers(out: Path, model: str | None, profiles: str | None) -> tuple[P
 
     model_path = Path(model) if model else (ARTIFACTS / "ngsim_model.pt" if (ARTIFACTS / "ngsim_model.pt").is_file() else out / "ngsim_model.pt")
     profiles_path = Path(profiles) if profiles else (ARTIFACTS / "ngsim_profiles.json" if (ARTIFACTS / "ngsim_profiles.json").is_file() else out / "ngsim_profiles.json")
-    if not model_path.is_file() or not profiles_path.is_file():
+    make_model, make_profiles = "model" in need and not model_path.is_file(), "profiles" in need and not profiles_path.is_file()
+    if make_model or make_profiles:
         table = import_ngsim(NGSIM).table
-        if not model_path.is_file():
+        if make_model:
             save(learn(table, progress=False), model_path)
-        if not profiles_path.is_file():
+        if make_profiles:
             write_profiles(calibrate(table, progress=False), profiles_path.with_suffix(".xml"))
     return model_path, profiles_path
 
@@ -233,7 +235,8 @@ def main() -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     experiments = tuple(args.experiment.split(",")) if args.experiment else ("ring", "platoon", "bottleneck", "fd")
-    model, profiles = ngsim_drivers(out, args.model, args.profiles) if args.part in ("all", "ngsim-learned", "ngsim-idm", "cooperation") else (None, None)
+    need = {"all": ("model", "profiles"), "cooperation": ("model", "profiles"), "ngsim-learned": ("model",), "ngsim-idm": ("profiles",)}.get(args.part, ())
+    model, profiles = ngsim_drivers(out, args.model, args.profiles, need=need) if need else (None, None)
     if args.part in ("all", "platoon-replay"):
         import platoon_replay
 
