@@ -584,37 +584,27 @@ def build_on_ramp(folder: str | os.PathLike, *, main_flow: float = 3000.0, truck
     vType ``car`` (SUMO's IDM) unless ``car_type`` names another one (or a vTypeDistribution),
     defined in the ``additional`` files (e.g. calibrated ``profiles.xml``). Returns the
     ``.sumocfg`` (tripinfo output)."""
-    import shutil
-
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    (folder / "ramp.nod.xml").write_text(
-        '<nodes>\n    <node id="in" x="0" y="0"/>\n    <node id="merge_start" x="1500" y="0"/>\n    <node id="merge_end" x="1800" y="0"/>\n'
-        '    <node id="diverge" x="2800" y="0"/>\n    <node id="out" x="3800" y="0"/>\n    <node id="ramp_start" x="1000" y="-150"/>\n'
-        '    <node id="off_end" x="3300" y="-150"/>\n</nodes>\n')
-    (folder / "ramp.edg.xml").write_text(
-        '<edges>\n    <edge id="main_in" from="in" to="merge_start" numLanes="2" speed="33.33"/>\n'
-        '    <edge id="ramp" from="ramp_start" to="merge_start" numLanes="1" speed="22.22"/>\n'
-        '    <edge id="merge" from="merge_start" to="merge_end" numLanes="3" speed="27.78"/>\n'
-        '    <edge id="main" from="merge_end" to="diverge" numLanes="2" speed="27.78"/>\n'
-        '    <edge id="main_out" from="diverge" to="out" numLanes="2" speed="27.78"/>\n'
-        '    <edge id="off" from="diverge" to="off_end" numLanes="1" speed="22.22"/>\n</edges>\n')
+    nodes = ('    <node id="in" x="0" y="0"/>\n    <node id="merge_start" x="1500" y="0"/>\n    <node id="merge_end" x="1800" y="0"/>\n'
+             '    <node id="diverge" x="2800" y="0"/>\n    <node id="out" x="3800" y="0"/>\n    <node id="ramp_start" x="1000" y="-150"/>\n'
+             '    <node id="off_end" x="3300" y="-150"/>\n')
+    edges = ('    <edge id="main_in" from="in" to="merge_start" numLanes="2" speed="33.33"/>\n'
+             '    <edge id="ramp" from="ramp_start" to="merge_start" numLanes="1" speed="22.22"/>\n'
+             '    <edge id="merge" from="merge_start" to="merge_end" numLanes="3" speed="27.78"/>\n'
+             '    <edge id="main" from="merge_end" to="diverge" numLanes="2" speed="27.78"/>\n'
+             '    <edge id="main_out" from="diverge" to="out" numLanes="2" speed="27.78"/>\n'
+             '    <edge id="off" from="diverge" to="off_end" numLanes="1" speed="22.22"/>\n')
     # The auxiliary lane (merge_0) has no successor: its cars must change to the mainline.
-    (folder / "ramp.con.xml").write_text(
-        '<connections>\n    <connection from="main_in" to="merge" fromLane="0" toLane="1"/>\n'
-        '    <connection from="main_in" to="merge" fromLane="1" toLane="2"/>\n    <connection from="ramp" to="merge" fromLane="0" toLane="0"/>\n'
-        '    <connection from="merge" to="main" fromLane="1" toLane="0"/>\n    <connection from="merge" to="main" fromLane="2" toLane="1"/>\n'
-        '    <connection from="main" to="off" fromLane="0" toLane="0"/>\n    <connection from="main" to="main_out" fromLane="0" toLane="0"/>\n'
-        '    <connection from="main" to="main_out" fromLane="1" toLane="1"/>\n</connections>\n')
-    _run_tool([sumo_binary("netconvert"), "-n", str(folder / "ramp.nod.xml"), "-e", str(folder / "ramp.edg.xml"), "-x", str(folder / "ramp.con.xml"),
-               "-o", str(folder / "ramp.net.xml"), "--no-turnarounds", "true"], "netconvert")
-    names = []
-    for f in additional:
-        f = Path(f)
+    connections = ('    <connection from="main_in" to="merge" fromLane="0" toLane="1"/>\n'
+                   '    <connection from="main_in" to="merge" fromLane="1" toLane="2"/>\n    <connection from="ramp" to="merge" fromLane="0" toLane="0"/>\n'
+                   '    <connection from="merge" to="main" fromLane="1" toLane="0"/>\n    <connection from="merge" to="main" fromLane="2" toLane="1"/>\n'
+                   '    <connection from="main" to="off" fromLane="0" toLane="0"/>\n    <connection from="main" to="main_out" fromLane="0" toLane="0"/>\n'
+                   '    <connection from="main" to="main_out" fromLane="1" toLane="1"/>\n')
+    _net(folder, "ramp", nodes, edges, connections)
+    for f in map(Path, additional):
         if not f.is_file():
             raise ScenarioError(f"{f}: no such additional file for the on-ramp scenario")
-        shutil.copyfile(f, folder / f.name)
-        names.append(f.name)
     for name, value in (("main_flow", main_flow), ("trucks", trucks), ("ramp_flow", ramp_flow)):
         if not (np.isfinite(value) and value >= 0):
             raise ScenarioError(f"on-ramp: {name}={value!r} must be a flow ≥ 0 veh/h")
@@ -638,12 +628,9 @@ def build_on_ramp(folder: str | os.PathLike, *, main_flow: float = 3000.0, truck
              '</routes>\n']
     lines = [line for line in lines if 'vehsPerHour="0"' not in line]  # SUMO refuses a flow of 0 veh/h
     (folder / "ramp.rou.xml").write_text("".join(lines))
-    cfg = _sumocfg(folder / "on_ramp.sumocfg", net="ramp.net.xml", routes="ramp.rou.xml", step_length=step_length, end=end,
-                   outputs={"tripinfo-output": "tripinfo.xml"})
-    if names:  # the additional files go into the config's input section
-        text = cfg.read_text().replace('    </input>', f'        <additional-files value="{",".join(names)}"/>\n    </input>')
-        cfg.write_text(text)
-    return cfg
+    return _traffic_cfg(folder, "ramp", tuple(map(Path, additional)), step_length, end, {"tripinfo-output": "tripinfo.xml"})
+
+
 # --------------------------------------------------------------------------------------------
 # The classic traffic experiments (``driverstyle traffic``): ring, straight road, on-ramp
 # --------------------------------------------------------------------------------------------
