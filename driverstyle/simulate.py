@@ -252,12 +252,25 @@ def policy_features(speed: np.ndarray, gap: np.ndarray, leader_speed: np.ndarray
     return features_from_arrays(np.nan_to_num(speed) * kk, gap * kk, leader_speed * kk)
 
 
-def next_speed(speed: np.ndarray, scaled_accel: np.ndarray, k: np.ndarray, cap: np.ndarray, decel: np.ndarray, dt: float) -> np.ndarray:
+def next_speed(speed: np.ndarray, scaled_accel: np.ndarray, k: np.ndarray, cap: np.ndarray, decel: np.ndarray, dt: float,
+               *, comfortable: bool = True, safe_bound: np.ndarray | None = None) -> np.ndarray:
     """The commanded speed (m/s): the policy's acceleration back in real units (÷ k), never
     below 0 and never accelerating above ``cap`` (the lane's limit × the vehicle's speed
     factor). A vehicle above the cap (its lane has just become slower) brakes toward it at
-    ``decel`` (m/s², its vType's comfortable deceleration) rather than in one step."""
+    ``decel`` (m/s², its vType's comfortable deceleration) rather than in one step.
+
+    With ``comfortable`` (SUMO's safe speed on) the policy brakes harder than ``decel`` only
+    where its safety cap asks for it (``safe_bound``, m/s² in the scaled world: the model's
+    :meth:`~driverstyle.learn.model.StyleBCModel.safe_bound`; None: never), as SUMO's own
+    car-following models brake harder than their decel only when a collision would follow
+    otherwise. The policies' IDM prior, like the IDM, asks for up to the cap's maximum
+    deceleration when a car cuts in well inside its desired gap with nothing to fear (a faster
+    car 11 m ahead at 27 m/s, on the bottleneck's merge), and SUMO logs each such step as an
+    emergency braking."""
     wanted = speed + scaled_accel / k * dt
+    if comfortable:
+        must = -decel if safe_bound is None else np.minimum(-decel, safe_bound / k)
+        wanted = np.maximum(wanted, speed + must * dt)
     ceiling = np.maximum(cap, speed - decel * dt)
     return np.clip(wanted, 0.0, ceiling)
 
@@ -609,7 +622,8 @@ def _loop(config, model, work, assignment, resolved, *, tracked, stream, record,
                     clock = time.perf_counter()
                     accel = policy(feats, tracked.driver[rows])
                     spent["policy"] += time.perf_counter() - clock
-                    target = next_speed(state.speed[rows], accel, k, cap, tracked.decel[rows], dt)
+                    target = next_speed(state.speed[rows], accel, k, cap, tracked.decel[rows], dt, comfortable=sumo_safety,
+                                        safe_bound=model.safe_bound(feats) if sumo_safety else None)
                     if cooperate:
                         target, yielding = lane_change_yield(target, state.speed[rows], state.sumo_speed[rows], commanded[rows],
                                                              last_speed[rows] + tracked.accel[rows] * dt, tracked.decel[rows], dt)
