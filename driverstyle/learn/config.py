@@ -1,0 +1,103 @@
+"""Training configuration of Style BC and BC (:class:`TrainConfig`) and the names it chooses among."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+from driverstyle.types import DriverstyleError
+
+#: Algorithms that learn from the table alone, and those that learn in the simulator (GAIL, InfoGAIL).
+TABLE_ALGOS: tuple[str, ...] = ("stylebc", "bc")
+ADVERSARIAL_ALGOS: tuple[str, ...] = ("gail", "infogail")
+ALGOS: tuple[str, ...] = TABLE_ALGOS + ADVERSARIAL_ALGOS
+#: Algorithms whose policy takes a style vector (InfoGAIL's latent codes play the role of styles).
+STYLED_ALGOS: tuple[str, ...] = ("stylebc", "infogail")
+#: Policy priors: "none" (the paper's network) or "idm" (IDM plus a bounded learned residual).
+PRIORS: tuple[str, ...] = ("none", "idm")
+#: Initial IDM parameters of the "idm" prior, Treiber & Kesting's highway values (learned from
+#: there): desired speed v0 33.3 m/s, time headway T 1.5 s, jam gap s0 2 m, maximum accel a
+#: 1 m/s², comfortable decel b 1.5 m/s² (acceleration exponent δ = 4, fixed).
+IDM_PRIOR_INIT: tuple[float, ...] = (33.3, 1.5, 2.0, 1.0, 1.5)
+
+
+@dataclass(frozen=True, kw_only=True)
+class TrainConfig:
+    """Hyper-parameters of Style BC and BC. Defaults suit tables of a few to a few hundred drivers."""
+
+    style_dim: int = 8  # d, length of a style vector c
+    # Wide shared layers, a lighter policy head: θ is the state representation the paper has the
+    # style policy borrow (it gets no backward pass there), so a Style BC step stays cheap next to
+    # a BC step; a head narrower than 64 separates styles less reliably with n_styles.
+    shared_sizes: tuple[int, ...] = (128, 128)  # widths of the shared layers θ (tanh), at least one
+    policy_sizes: tuple[int, ...] = (64,)  # hidden widths of the policy layers ω, before the (mean, log_std) output
+    k: float = 0.9  # Eq. 5: θ_style ← k·θ_style + (1−k)·θ_target each step; 0 copies, 1 freezes
+    lr: float = 3e-3  # Adam learning rate of θ_target, ω_target and ω_style
+    style_lr: float = 5e-2  # AdaGrad learning rate of the style vectors C (embeddings want a larger step)
+    style_init_std: float = 0.1  # standard deviation of the random initial style vectors
+    nll_beta: float = 1.0  # β of the β-NLL loss (0: plain Gaussian NLL); see beta_nll
+    epochs: int = 40  # passes over the table
+    warmup_epochs: int = 10  # n_styles only: first epochs with one vector per episode, before N are chosen among them
+    # n_styles only: epochs between Eq. 6 re-selections. A net trained a while on one grouping
+    # fits its majority before its exceptions, so Eq. 6 then moves the exceptions where they belong.
+    reselect_epochs: int = 5
+    restarts: int = 3  # n_styles only: independent runs (seeds seed, seed+1, …); the most likely grouping is kept
+    batch_size: int = 256  # rows per minibatch
+    history: int = 0  # previous rows of the episode in the observation
+    # Safety by construction: every action is capped so that the follower's next speed is one it
+    # could still stop from, after ``safe_reaction`` s, behind a leader braking at ``safe_decel``
+    # (Krauss's safe speed). With safe_reaction ≥ dt a follower cannot close a gap faster than it
+    # can stop, so leader replay never overlaps unless the leader brakes harder than that.
+    safety: bool = True
+    safe_decel: float = 4.0  # m/s², the leader's braking the follower must be able to match
+    safe_reaction: float = 0.5  # s, the follower's reaction time in the safe speed (≥ dt)
+    max_decel: float = 9.0  # m/s², the hardest a capped action brakes (SUMO's default emergencyDecel)
+    # Shrinkage of a driver's action towards the population policy's, by the amount of data:
+    # weight n / (n + shrink_rows) for a driver of n rows (see StyleBCModel.driver_weights); 0: none.
+    shrink_rows: int = 0
+    # Physics-informed policy (prior "idm"): the policy's mean acceleration is the IDM's (Treiber,
+    # Hennecke & Helbing 2000) plus a learned residual of at most ``residual_bound``; the style
+    # vector (style_dim 5) is the driver's log-ratios of the IDM parameters to the population's,
+    # each within ±prior_bound, instead of an input of ω_style. "none": the paper's policy.
+    prior: str = "none"
+    residual_bound: float = 3.0  # m/s², the largest acceleration the network adds to the IDM's
+    prior_bound: float = 1.0  # largest |log| ratio of a driver's IDM parameter to the population's
+    log_std_min: float = -5.0  # clamp of the policy's log standard deviation, normalised accel units
+    log_std_max: float = 2.0
+    seed: int = 0  # seeds initialisation, shuffling and the warm-up's probes
+    device: str = "cpu"
+
+    def __post_init__(self) -> None:
+        positive = ("style_dim", "epochs", "batch_size", "reselect_epochs", "restarts")
+        bad = [f"{name}={getattr(self, name)!r}" for name in positive if not _is_int(getattr(self, name)) or getattr(self, name) < 1]
+        bad += [f"{name}={getattr(self, name)!r}" for name in ("warmup_epochs", "history", "seed", "shrink_rows") if not _is_int(getattr(self, name)) or getattr(self, name) < 0]
+        if not self.shared_sizes or not all(_is_int(s) and s > 0 for s in (*self.shared_sizes, *self.policy_sizes)):
+            bad.append(f"shared_sizes={self.shared_sizes!r} policy_sizes={self.policy_sizes!r}")
+        if not 0.0 <= self.k <= 1.0:
+            bad.append(f"k={self.k!r} (must be in [0, 1])")
+        if not (self.lr > 0 and self.style_lr > 0 and self.style_init_std >= 0):
+            bad.append(f"lr={self.lr!r} style_lr={self.style_lr!r} style_init_std={self.style_init_std!r}")
+        if not (self.safe_decel > 0 and self.safe_reaction > 0 and self.max_decel > 0):
+            bad.append(f"safe_decel={self.safe_decel!r} safe_reaction={self.safe_reaction!r} max_decel={self.max_decel!r} (all must be positive)")
+        if self.prior not in PRIORS:
+            bad.append(f"prior={self.prior!r} (choose {' or '.join(PRIORS)})")
+        elif self.prior == "idm" and self.style_dim != len(IDM_PRIOR_INIT):
+            bad.append(f"style_dim={self.style_dim!r} with prior 'idm' (its style vector is the {len(IDM_PRIOR_INIT)} IDM parameters' log-ratios: use style_dim={len(IDM_PRIOR_INIT)}, or prior 'none' for the paper's network)")
+        if not (self.residual_bound > 0 and self.prior_bound > 0):
+            bad.append(f"residual_bound={self.residual_bound!r} prior_bound={self.prior_bound!r} (both must be positive)")
+        if not self.log_std_min < self.log_std_max:
+            bad.append(f"log_std range [{self.log_std_min}, {self.log_std_max}]")
+        if bad:
+            raise DriverstyleError(f"invalid training configuration: {'; '.join(bad)}")
+
+    def to_dict(self) -> dict:
+        """Plain str/int/float/list values, for the model file."""
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, values: dict) -> "TrainConfig":
+        """Inverse of :meth:`to_dict`."""
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
+
+
+def _is_int(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)

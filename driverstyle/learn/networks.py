@@ -1,0 +1,269 @@
+"""Style BC's networks: the policies, the IDM prior, the losses and the safety cap.
+
+Names follow the paper (Algorithm 1). The target policy π(a|s) is shared layers θ_target then
+policy layers ω_target; it sees the state only and doubles as plain BC. The style policy
+π(a|s,c) is shared layers θ_style (a soft copy of θ_target, never trained by gradient) then
+policy layers ω_style fed with the shared features and a style vector c, a row of the N×d table
+C. Both output a Gaussian (mean, log_std) over the acceleration, in normalised units: the
+networks see ``(obs − obs_mean) / obs_std`` and predict ``(accel − act_mean) / act_std``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import nn
+
+from driverstyle.learn.config import IDM_PRIOR_INIT, TrainConfig
+from driverstyle.types import GAP_RANGE, DriverstyleError
+
+_HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
+IDM_PRIOR_DELTA = 4.0
+PRIOR_MIN_GAP = 0.5  # m: the prior's interaction term divides by at least this gap (a closed gap reads 0.5 m)
+
+
+def mlp(in_size: int, sizes: tuple[int, ...], *, activate_last: bool) -> nn.Sequential:
+    """Linear layers of the given widths with tanh between them (and after the last if asked)."""
+    layers: list[nn.Module] = []
+    for i, size in enumerate(sizes):
+        layers.append(nn.Linear(in_size, size))
+        if activate_last or i < len(sizes) - 1:
+            layers.append(nn.Tanh())
+        in_size = size
+    return nn.Sequential(*layers)
+
+
+def idm_prior_accel(speed, gap, relative_speed, log_params, *, max_decel: float):
+    """The IDM acceleration (m/s², at least −``max_decel``) of the "idm" prior, in numpy or torch.
+
+    ``speed`` m/s, ``gap`` m (GAP_RANGE without a leader: a free road, nearly), ``relative_speed``
+    leader − follower m/s; ``log_params`` (..., 5): log of v0 m/s, T s, s0 m, a m/s², b m/s²."""
+    xp = torch if isinstance(speed, torch.Tensor) else np
+    v0, tau, s0, a, b = (xp.exp(log_params[..., i]) for i in range(5))
+    dynamic = speed * tau - speed * relative_speed / (2.0 * xp.sqrt(a * b))
+    s_star = s0 + xp.maximum(dynamic, 0.0 * dynamic)
+    room = xp.maximum(gap, PRIOR_MIN_GAP + 0.0 * gap)
+    accel = a * (1.0 - (speed / v0) ** IDM_PRIOR_DELTA - (s_star / room) ** 2)
+    return xp.maximum(accel, -max_decel + 0.0 * accel)
+
+
+class IDMPrior(nn.Module):
+    """The "idm" prior: the population's IDM parameters; for a style policy, a style vector c is
+    the driver's log-ratios of them (v0, T, s0, a, b), each bounded by ``prior_bound`` (tanh),
+    so that c = 0 is the population and ``identify`` compares drivers by their IDM. It works on
+    the networks' normalised units with the normalisation of the :class:`StyleBCNet` it belongs
+    to, read from that network at every call (:meth:`use_normalisation`): one copy, so code that
+    edits the network's statistics cannot leave the prior's stale."""
+
+    def __init__(self, *, config: TrainConfig, styled: bool):
+        super().__init__()
+        self.log_params = nn.Parameter(torch.log(torch.tensor(IDM_PRIOR_INIT)))
+        self.per_driver = styled  # a style policy's prior: c moves the parameters
+        self.bound, self.max_decel = config.prior_bound, config.max_decel
+        self._normalisation = None  # the owning network's StyleBCNet.normalisation (a bound method)
+
+    def use_normalisation(self, normalisation) -> None:
+        """Read the normalisation from ``normalisation()`` (a dict of obs_mean, obs_std, act_mean,
+        act_std tensors, :meth:`StyleBCNet.normalisation`) at every call. A callable, not the
+        tensors: ``.to(device)`` and ``load_state_dict`` replace or refill the network's buffers,
+        and the prior must see the network's current ones."""
+        self._normalisation = normalisation
+
+    def normalisation(self) -> dict[str, torch.Tensor]:
+        if self._normalisation is None:
+            raise DriverstyleError("this idm prior belongs to no StyleBCNet: it has no normalisation to work in")
+        return self._normalisation()
+
+    @property
+    def act_std(self) -> torch.Tensor:
+        """The network's action standard deviation (m/s² per normalised unit)."""
+        return self.normalisation()["act_std"]
+
+    def driver_log_params(self, c: torch.Tensor | None) -> torch.Tensor:
+        """Log IDM parameters, (5,) for the population or (n, 5) for style vectors ``c``."""
+        if c is None or not self.per_driver:
+            return self.log_params
+        return self.log_params + self.bound * torch.tanh(c / self.bound)
+
+    def forward(self, x: torch.Tensor, c: torch.Tensor | None) -> torch.Tensor:
+        """The prior's acceleration in normalised units, for normalised observations ``x``."""
+        norm = self.normalisation()
+        raw = x[..., :3] * norm["obs_std"][:3] + norm["obs_mean"][:3]  # speed, gap, relative speed of the current row
+        accel = idm_prior_accel(raw[..., 0], raw[..., 1], raw[..., 2], self.driver_log_params(c), max_decel=self.max_decel)
+        return (accel - norm["act_mean"]) / norm["act_std"]
+
+
+def bounded(residual, bound):
+    """``bound``·tanh(residual / bound): about ``residual`` when small, never beyond ±``bound``."""
+    xp = torch if isinstance(residual, torch.Tensor) else np
+    return bound * xp.tanh(residual / bound)
+
+
+class _GaussianPolicy(nn.Module):
+    """Shared layers θ then policy layers ω with a (mean, log_std) output; with the "idm"
+    prior, the mean is the prior's plus ω's output bounded by ``residual_bound``."""
+
+    def __init__(self, *, n_features: int, extra_inputs: int, config: TrainConfig, styled: bool = False):
+        super().__init__()
+        self.shared = mlp(n_features, config.shared_sizes, activate_last=True)
+        self.policy = mlp(config.shared_sizes[-1] + extra_inputs, (*config.policy_sizes, 2), activate_last=False)
+        self.log_std_range = (config.log_std_min, config.log_std_max)
+        self.prior = IDMPrior(config=config, styled=styled) if config.prior == "idm" else None
+        self.residual_bound = config.residual_bound  # m/s²
+
+    def omega(self) -> list[nn.Parameter]:
+        """The policy layers' parameters ω (the prior's included): what the head's optimiser trains."""
+        return list(self.policy.parameters()) + ([] if self.prior is None else list(self.prior.parameters()))
+
+    def head(self, features: torch.Tensor, obs: torch.Tensor | None = None, c: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        mean, log_std = self.policy(features).unbind(-1)
+        if self.prior is not None:
+            mean = bounded(mean, self.residual_bound / self.prior.act_std) + self.prior(obs, c)
+        return mean, log_std.clamp(*self.log_std_range)
+
+
+class TargetPolicy(_GaussianPolicy):
+    """π(a|s): θ_target → ω_target. Its input is the state only."""
+
+    def __init__(self, *, n_features: int, config: TrainConfig):
+        super().__init__(n_features=n_features, extra_inputs=0, config=config)
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.head(self.shared(obs), obs)
+
+
+class StylePolicy(_GaussianPolicy):
+    """π(a|s,c): θ_style → ω_style([shared features, c]); with the "idm" prior, c sets the
+    driver's IDM parameters and ω_style (the residual) sees the shared features only."""
+
+    def __init__(self, *, n_features: int, config: TrainConfig):
+        super().__init__(n_features=n_features, extra_inputs=config.style_dim if config.prior == "none" else 0, config=config, styled=True)
+
+    def forward(self, obs: torch.Tensor, c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.styled(self.shared(obs), c, obs)
+
+    def styled(self, features: torch.Tensor, c: torch.Tensor, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """ω_style on shared features already computed (``obs``: the normalised observations they came from)."""
+        if self.prior is not None:
+            return self.head(features, obs, c)
+        return self.head(torch.cat([features, c], dim=-1))
+
+
+def gaussian_nll(mean: torch.Tensor, log_std: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Per-sample negative log-likelihood of ``target`` under N(mean, exp(log_std)²), nats."""
+    return 0.5 * ((target - mean) * torch.exp(-log_std)) ** 2 + log_std + _HALF_LOG_2PI
+
+
+def beta_nll(mean: torch.Tensor, log_std: torch.Tensor, target: torch.Tensor, beta: float) -> torch.Tensor:
+    """The training loss D: the Gaussian NLL weighted per sample by σ^(2β), σ not differentiated
+    (β-NLL, Seitzer et al., ICLR 2022). With β = 0 it is the plain NLL, which lets a network
+    explain the rare hard rows (a keep_speed driver braking from 25 m/s, a cut-in) by a wide σ
+    instead of fitting their mean; measured on 3 styles × 4 drivers, plain NLL left Style BC's
+    accel RMSE at 0.52 m/s² against 0.09 m/s² with β = 1, whose mean gradient is MSE's."""
+    weight = torch.exp(2.0 * beta * log_std.detach())
+    return weight * gaussian_nll(mean, log_std, target)
+
+
+def safe_accel(speed, gap, leader_speed, *, dt: float, decel: float, reaction: float):
+    """The largest acceleration (m/s²) after which the follower can still stop behind its leader:
+    Krauss's safe speed v_safe = −b·τ + √((b·τ)² + v_l² + 2·b·gap) (b ``decel`` m/s², τ
+    ``reaction`` s) as the next speed. numpy arrays or torch tensors; +inf without a leader
+    (a NaN leader speed or a gap beyond GAP_RANGE)."""
+    xp = torch if isinstance(speed, torch.Tensor) else np
+    bt = decel * reaction
+    has_leader = (gap < GAP_RANGE) & (leader_speed == leader_speed)  # NaN ≠ NaN
+    lead = xp.where(has_leader, leader_speed, 0.0 * speed)
+    room = xp.where(has_leader, gap, 0.0 * speed).clip(min=0.0)
+    v_safe = xp.sqrt(bt * bt + lead * lead + 2.0 * decel * room) - bt
+    return xp.where(has_leader, (v_safe - speed) / dt, xp.inf + 0.0 * speed)
+
+
+def row_state(features):
+    """(speed, gap, leader speed) of the current row of observations (see observation.py)."""
+    speed, gap, relative = features[..., 0], features[..., 1], features[..., 2]
+    return speed, gap, speed + relative
+
+
+#: Driver index of a driver the model does not know: driven by the population (target) policy.
+POPULATION = -1
+
+
+def blended_policy(net: "StyleBCNet", x: torch.Tensor, rows: torch.Tensor | None, weights: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Normalised (mean, log_std) for normalised observations ``x``: the target policy moved by
+    ``weights`` (per row, 0…1) towards the style policy with rows ``rows`` of C."""
+    if rows is None or net.style is None or not bool((weights > 0).any()):
+        return net.target(x)
+    style = net.style(x, net.style_table(rows))
+    if bool((weights == 1).all()):
+        return style
+    target = net.target(x)
+    return tuple(t + weights * (s - t) for t, s in zip(target, style))
+
+
+class StyleBCNet(nn.Module):
+    """Target policy, style policy, style table C and the normalisation, in one module.
+
+    A ``bc`` net has the target policy only. θ_style starts as a copy of θ_target and has
+    ``requires_grad`` off: it moves only by the soft update of Eq. 5.
+    """
+
+    def __init__(self, *, n_features: int, n_styles: int, config: TrainConfig, with_style: bool):
+        super().__init__()
+        self.target = TargetPolicy(n_features=n_features, config=config)
+        self.style: StylePolicy | None = None
+        self.style_table: nn.Embedding | None = None
+        if with_style:
+            self.style = StylePolicy(n_features=n_features, config=config)
+            self.style.shared.load_state_dict(self.target.shared.state_dict())
+            self.style.shared.requires_grad_(False)
+            self.style_table = nn.Embedding(n_styles, config.style_dim)
+            nn.init.normal_(self.style_table.weight, std=config.style_init_std)
+        self.register_buffer("obs_mean", torch.zeros(n_features))
+        self.register_buffer("obs_std", torch.ones(n_features))
+        self.register_buffer("act_mean", torch.zeros(()))
+        self.register_buffer("act_std", torch.ones(()))
+        for policy in (self.target, self.style):
+            if policy is not None and policy.prior is not None:
+                policy.prior.use_normalisation(self.normalisation)
+
+    def normalisation(self) -> dict[str, torch.Tensor]:
+        return {name: getattr(self, name) for name in ("obs_mean", "obs_std", "act_mean", "act_std")}
+
+    def set_normalisation(self, obs: np.ndarray, act: np.ndarray) -> None:
+        """Mean and standard deviation of the training features and accelerations."""
+        for name, values in (("obs", obs), ("act", act)):
+            std = values.std(axis=0)
+            getattr(self, f"{name}_mean").copy_(torch.as_tensor(values.mean(axis=0)))
+            # A constant feature (e.g. has_leader on a table without free road) is left as is.
+            getattr(self, f"{name}_std").copy_(torch.as_tensor(np.where(std > 1e-6, std, 1.0)))
+
+    def normalise_obs(self, obs: torch.Tensor) -> torch.Tensor:
+        return (obs - self.obs_mean) / self.obs_std
+
+    def predict(self, obs: torch.Tensor, rows: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Normalised (mean, log_std) for raw observations; ``rows`` of C, or None for the target policy."""
+        x = self.normalise_obs(obs)
+        if rows is None or self.style is None:
+            return self.target(x)
+        return self.style(x, self.style_table(rows))
+
+
+def style_errors(style: StylePolicy, vectors: torch.Tensor, obs: torch.Tensor, act: torch.Tensor, codes: torch.Tensor, n_episodes: int, *, metric: str = "nll") -> torch.Tensor:
+    """Mean error of every episode under every style vector, shape (E, len(vectors)) (Eq. 6's criterion).
+
+    ``obs`` and ``act`` are normalised; ``codes`` gives each row's episode. ``metric`` "nll" is
+    the Gaussian negative log-likelihood (nats per row), "mse" the squared error of the mean.
+    """
+    if metric not in ("nll", "mse"):
+        raise DriverstyleError(f"unknown error metric {metric!r}; choose nll or mse")
+    totals = torch.zeros(len(vectors), n_episodes, device=vectors.device)
+    with torch.no_grad():
+        features = style.shared(obs)
+        for row, c in enumerate(vectors):  # one pass over the data per style vector
+            mean, log_std = style.styled(features, c.expand(len(features), -1), obs)
+            error = gaussian_nll(mean, log_std, act) if metric == "nll" else (mean - act) ** 2
+            totals[row].index_add_(0, codes, error)
+    counts = torch.bincount(codes, minlength=n_episodes)
+    return (totals / counts).T  # NaN for an episode without rows
