@@ -146,7 +146,7 @@ def _cmd_train(args) -> int:
         raise _bad_path(out)
     table = read_table(args.table)
     # Flags left unset take the defaults for this table (driverstyle.learn.recipe.default_config).
-    given = {k: getattr(args, k) for k in ("style_dim", "k", "lr", "style_lr", "epochs", "batch_size", "seed", "prior")}
+    given = {k: getattr(args, k) for k in ("style_dim", "k", "lr", "style_lr", "epochs", "batch_size", "seed", "prior", "lane_changes")}
     given = {k: v for k, v in given.items() if v is not None}
     given["shared_sizes"] = tuple(args.shared_sizes)
     given["policy_sizes"] = tuple(args.policy_sizes)
@@ -190,7 +190,7 @@ def _cmd_train(args) -> int:
     kind = "real drivers" if is_real(table) else "simulated drivers"
     tuned = f", fine-tuned by leader replay ({model.finetune_config['steps']} steps)" if model.finetune_config else ""
     print(f"wrote {out}: {model.algo} for {kind}, {len(model.driver_ids)} drivers, {model.n_styles} style vectors, "
-          f"history {model.config.history}{tuned}")
+          f"history {model.config.history}{tuned}{', with the lane-change head' if model.has_lane_head else ''}")
     return 0
 
 
@@ -525,6 +525,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--prior", choices=PRIORS, default=None,
                    help="policy: none (the paper's network) or idm (IDM plus a bounded learned residual, a style vector "
                         "is the driver's IDM parameters); default: idm for real drivers with stylebc or bc, none otherwise")
+    p.add_argument("--lane-changes", action=argparse.BooleanOptionalAction, default=None,
+                   help="stylebc, bc: learn lane-change decisions too (a keep/left/right head beside accel; the table needs "
+                        "the lane-change columns); default: on exactly when the table has lane changes")
     p.add_argument("--style-dim", type=_in(COUNT), default=None,
                    help=f"d, length of a style vector (default: {defaults.style_dim}; 5 with the idm prior)")
     p.add_argument("--shared-sizes", type=_in(COUNT), nargs="+", default=list(defaults.shared_sizes), metavar="W",

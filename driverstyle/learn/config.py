@@ -61,6 +61,14 @@ class TrainConfig:
     prior: str = "none"
     residual_bound: float = 3.0  # m/s², the largest acceleration the network adds to the IDM's
     prior_bound: float = 1.0  # largest |log| ratio of a driver's IDM parameter to the population's
+    # The lane-change head (keep / left / right beside the accel head): None turns it on exactly
+    # when the table has lane changes (a non-trivial ``lane_change`` column); True forces it (the
+    # table must carry the neighbour columns), False keeps the policy longitudinal.
+    lane_changes: bool | None = None
+    # Class weighting of the head's likelihood: class k's rows weigh f_k^−power (f_k its share of
+    # rows), divided out again at inference so that the probabilities stay calibrated; 0: none,
+    # 1: balanced. Chosen on validation (LANE_CLASS_POWER_VALIDATION in learn/train.py).
+    lane_class_power: float = 0.5
     log_std_min: float = -5.0  # clamp of the policy's log standard deviation, normalised accel units
     log_std_max: float = 2.0
     seed: int = 0  # seeds initialisation, shuffling and the warm-up's probes
@@ -84,6 +92,10 @@ class TrainConfig:
             bad.append(f"style_dim={self.style_dim!r} with prior 'idm' (its style vector is the {len(IDM_PRIOR_INIT)} IDM parameters' log-ratios: use style_dim={len(IDM_PRIOR_INIT)}, or prior 'none' for the paper's network)")
         if not (self.residual_bound > 0 and self.prior_bound > 0):
             bad.append(f"residual_bound={self.residual_bound!r} prior_bound={self.prior_bound!r} (both must be positive)")
+        if self.lane_changes not in (None, True, False):
+            bad.append(f"lane_changes={self.lane_changes!r} (choose None, True or False)")
+        if isinstance(self.lane_class_power, bool) or not isinstance(self.lane_class_power, (int, float)) or not 0.0 <= self.lane_class_power <= 2.0:
+            bad.append(f"lane_class_power={self.lane_class_power!r} (must be in [0, 2])")
         if not self.log_std_min < self.log_std_max:
             bad.append(f"log_std range [{self.log_std_min}, {self.log_std_max}]")
         if bad:

@@ -418,7 +418,9 @@ def finetune_replay(model: StyleBCModel, table: pd.DataFrame, *, config: Finetun
         for label, groups, loss_of in stages:
             if from_target and loss_of is style_loss:
                 with torch.no_grad():
-                    net.style.load_state_dict(net.target.state_dict())
+                    # The lane-change heads differ in width (the style one also takes c): each keeps its own.
+                    state = {k: v for k, v in net.target.state_dict().items() if not k.startswith("lane.")}
+                    net.style.load_state_dict({**net.style.state_dict(), **state})
                     net.style_table.weight.zero_()  # every driver starts as the population
             for p in net.parameters():
                 p.requires_grad_(False)

@@ -20,10 +20,12 @@ from driverstyle.learn.config import (  # noqa: F401 - re-exported
     ADVERSARIAL_ALGOS, ALGOS, IDM_PRIOR_INIT, PRIORS, STYLED_ALGOS, TABLE_ALGOS, TrainConfig,
 )
 from driverstyle.learn.networks import (  # noqa: F401 - re-exported
-    IDM_PRIOR_DELTA, POPULATION, PRIOR_MIN_GAP, IDMPrior, StyleBCNet, StylePolicy, TargetPolicy, beta_nll,
-    blended_policy, bounded, gaussian_nll, idm_prior_accel, mlp, row_state, safe_accel, style_errors,
+    IDM_PRIOR_DELTA, POPULATION, PRIOR_MIN_GAP, IDMPrior, LaneRows, StyleBCNet, StylePolicy, TargetPolicy, beta_nll,
+    blended_policy, bounded, gaussian_nll, idm_prior_accel, lane_log_probs, lane_mask, mlp, row_state, safe_accel, style_errors,
 )
-from driverstyle.learn.observation import FEATURE_NAMES, episode_codes, features_from_table
+from driverstyle.learn.observation import (
+    FEATURE_NAMES, LANE_CLASSES, LANE_INPUT_COLUMNS, episode_codes, features_from_table, lane_features_from_table, lane_labels_from_table,
+)
 from driverstyle.types import DriverstyleError, UnknownDriverError
 
 
@@ -155,6 +157,52 @@ class StyleBCModel:
             accel = (mean * self.net.act_std + self.net.act_mean).cpu().numpy().astype(np.float64)
         return self.cap(obs, accel)
 
+    @property
+    def has_lane_head(self) -> bool:
+        """Whether the model decides lane changes too (trained on a table with lane changes)."""
+        return self.net.has_lane_head
+
+    def lane_change_probs(self, features: np.ndarray, lane_features: np.ndarray, driver_index: np.ndarray | int | None = None) -> np.ndarray:
+        """Probabilities (float64, (n, 3)) of keep / left / right (:data:`LANE_CLASSES`) at this
+        step, one row per vehicle: ``features`` as for :meth:`act`, ``lane_features`` the
+        :func:`~driverstyle.learn.observation.lane_features_from_arrays` of the same vehicles.
+        Calibrated: the training's class weights are divided out, so they are per-step
+        probabilities at the table's time step :attr:`dt`. A side whose lane does not exist has
+        probability 0. ``driver_index`` as for :meth:`act`; a driver with a blend weight below
+        1 mixes its probabilities with the population's by that weight."""
+        if not self.has_lane_head:
+            raise DriverstyleError(f"this {self.algo} model has no lane-change head: train it on a table with lane changes "
+                                   "(generate --scenario lane_changing, or an import with the lane-change columns)")
+        obs = self.observations(features)
+        raw = np.asarray(lane_features, dtype=np.float32)
+        raw = raw[None, :] if raw.ndim == 1 else raw
+        if raw.shape != (len(obs), len(LANE_INPUT_COLUMNS)):
+            raise DriverstyleError(f"lane_features must have shape ({len(obs)}, {len(LANE_INPUT_COLUMNS)}) ({', '.join(LANE_INPUT_COLUMNS)}); got {np.shape(lane_features)}")
+        rows, weights = self.blend(driver_index, len(obs))
+        net = self.net
+        with torch.no_grad():
+            x = net.normalise_obs(torch.from_numpy(obs))
+            lane_raw = torch.from_numpy(raw)
+            lane_x, mask = net.normalise_lane(lane_raw), lane_mask(lane_raw)
+            probs = lane_log_probs(net.target.lane_logits(net.target.shared(x), lane_x), mask, net.lane_log_weights).exp()
+            if rows is not None and net.style is not None and (weights > 0).any():
+                c = net.style_table(rows)
+                style = lane_log_probs(net.style.lane_logits(net.style.shared(x), lane_x, c), mask, net.lane_log_weights).exp()
+                probs = probs + torch.as_tensor(weights, dtype=probs.dtype)[:, None] * (style - probs)
+        return probs.numpy().astype(np.float64)
+
+    def decide_lane_changes(self, features: np.ndarray, lane_features: np.ndarray, driver_index: np.ndarray | int | None = None, *,
+                            rng: np.random.Generator) -> np.ndarray:
+        """One lane-change decision per vehicle for this step: −1 right, 0 keep, +1 left (int64),
+        drawn from :meth:`lane_change_probs` with ``rng`` (seeded by the caller). A draw, not the
+        argmax: a lane change is a rare event of a few per cent per step at most, so the argmax
+        would nearly always keep the lane, while the draw reproduces the learned rate per step
+        (call it once per :attr:`dt` of simulated time)."""
+        probs = self.lane_change_probs(features, lane_features, driver_index)
+        u = rng.random(len(probs))
+        choice = (u[:, None] >= np.cumsum(probs, axis=1)).sum(axis=1).clip(max=len(LANE_CLASSES) - 1)
+        return np.asarray(LANE_CLASSES, dtype=np.int64)[choice]
+
     def observations(self, features) -> np.ndarray:
         """``features`` as the float32 (n, n_features) array the policy takes (one row: one vehicle)."""
         obs = np.asarray(features, dtype=np.float32)
@@ -190,7 +238,12 @@ class StyleBCModel:
         known = np.isfinite(accel)
         obs = self.net.normalise_obs(torch.as_tensor(features_from_table(table, history=self.config.history)[known]))
         act = (torch.as_tensor(accel[known]) - self.net.act_mean) / self.net.act_std
-        errors = style_errors(self.net.style, self.net.style_table.weight, obs, act, torch.as_tensor(codes[known]), len(keys), metric=metric)
+        lane = None
+        if self.has_lane_head:  # the joint likelihood, as in training (the table must carry the lane-change columns)
+            raw = torch.as_tensor(lane_features_from_table(table)[known])
+            labels = torch.as_tensor(lane_labels_from_table(table)[known])
+            lane = LaneRows(x=self.net.normalise_lane(raw), labels=labels, mask=lane_mask(raw, labels), log_weights=self.net.lane_log_weights)
+        errors = style_errors(self.net.style, self.net.style_table.weight, obs, act, torch.as_tensor(codes[known]), len(keys), metric=metric, lane=lane)
         # Back to physical units: log-density gains log(act_std), squared error scales by act_std².
         errors = errors + torch.log(self.net.act_std) if metric == "nll" else errors * self.net.act_std**2
         return pd.DataFrame(errors.numpy(), index=pd.MultiIndex.from_frame(keys), columns=range(self.n_styles))

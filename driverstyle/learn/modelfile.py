@@ -40,6 +40,8 @@ def save(model: StyleBCModel, path: str | os.PathLike) -> None:
         "weights": {"target": cpu(net.target.state_dict()), "style": {} if net.style is None else cpu(net.style.state_dict())},
         "style_table": torch.from_numpy(model.style_vectors),
         "normalisation": cpu(net.normalisation()),
+        # The lane-change head's buffers ({} without the head; its weights are in the policies').
+        "lane_head": cpu(net.lane_normalisation()),
         "driver_ids": list(model.driver_ids),
         "driver_rows": [int(r) for r in model.driver_rows],
         "driver_styles": dict(model.driver_styles),
@@ -109,7 +111,10 @@ def _model_from_payload(payload: dict) -> StyleBCModel:
     if not math.isfinite(dt) or dt <= 0:
         raise _Damaged(f"dt={dt}")
 
-    net = StyleBCNet(n_features=n_in, n_styles=max(n_styles, 0), config=config, with_style=styled)
+    lane_head = payload.get("lane_head") or {}  # absent from files before the head: no head
+    if not isinstance(lane_head, dict):
+        raise _Damaged(f"lane_head is {type(lane_head).__name__}, not dict")
+    net = StyleBCNet(n_features=n_in, n_styles=max(n_styles, 0), config=config, with_style=styled, lane_head=bool(lane_head))
     weights = _typed(payload, "weights", dict)
     net.target.load_state_dict(_without_prior_copy(weights["target"]))
     if net.style is not None:
@@ -120,6 +125,11 @@ def _model_from_payload(payload: dict) -> StyleBCModel:
         value = normalisation[name]
         if not isinstance(value, torch.Tensor) or value.shape != buffer.shape:
             raise _Damaged(f"normalisation {name}")
+        buffer.copy_(value)
+    for name, buffer in net.lane_normalisation().items():
+        value = lane_head[name]
+        if not isinstance(value, torch.Tensor) or value.shape != buffer.shape:
+            raise _Damaged(f"lane_head {name}")
         buffer.copy_(value)
     episode_rows = {(str(d), str(e)): int(r) for d, e, r in _typed(payload, "episode_rows", list)}
     return StyleBCModel(

@@ -11,12 +11,14 @@ networks see ``(obs − obs_mean) / obs_std`` and predict ``(accel − act_mean)
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 from torch import nn
 
 from driverstyle.learn.config import IDM_PRIOR_INIT, TrainConfig
+from driverstyle.learn.observation import LANE_CLASSES, LANE_INPUT_COLUMNS
 from driverstyle.types import GAP_RANGE, DriverstyleError
 
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
@@ -105,17 +107,34 @@ class _GaussianPolicy(nn.Module):
     """Shared layers θ then policy layers ω with a (mean, log_std) output; with the "idm"
     prior, the mean is the prior's plus ω's output bounded by ``residual_bound``."""
 
-    def __init__(self, *, n_features: int, extra_inputs: int, config: TrainConfig, styled: bool = False):
+    def __init__(self, *, n_features: int, extra_inputs: int, config: TrainConfig, styled: bool = False, lane_inputs: int = 0):
         super().__init__()
         self.shared = mlp(n_features, config.shared_sizes, activate_last=True)
         self.policy = mlp(config.shared_sizes[-1] + extra_inputs, (*config.policy_sizes, 2), activate_last=False)
         self.log_std_range = (config.log_std_min, config.log_std_max)
         self.prior = IDMPrior(config=config, styled=styled) if config.prior == "idm" else None
         self.residual_bound = config.residual_bound  # m/s²
+        # The lane-change head ω_lane: the shared features, the normalised neighbour features and
+        # (a style policy, with either prior) the style vector c → logits of keep / left / right.
+        self.lane: nn.Sequential | None = None
+        if lane_inputs:
+            width = config.shared_sizes[-1] + lane_inputs + (config.style_dim if styled else 0)
+            self.lane = mlp(width, (*config.policy_sizes, len(LANE_CLASSES)), activate_last=False)
 
     def omega(self) -> list[nn.Parameter]:
-        """The policy layers' parameters ω (the prior's included): what the head's optimiser trains."""
-        return list(self.policy.parameters()) + ([] if self.prior is None else list(self.prior.parameters()))
+        """The policy layers' parameters ω (the prior's and the lane-change head's included): what
+        the head's optimiser trains."""
+        heads = [self.policy] + [m for m in (self.prior, self.lane) if m is not None]
+        return [p for m in heads for p in m.parameters()]
+
+    def lane_logits(self, features: torch.Tensor, lane_x: torch.Tensor, c: torch.Tensor | None = None) -> torch.Tensor:
+        """Raw logits (n, 3) of the lane-change head on shared features and normalised neighbour
+        features ``lane_x`` (and c for a style policy); :meth:`StyleBCNet.lane_log_probs` turns
+        them into calibrated log-probabilities."""
+        if self.lane is None:
+            raise DriverstyleError("this policy has no lane-change head; train on a table with lane changes")
+        inputs = [features, lane_x] + ([] if c is None else [c.expand(len(features), -1)])
+        return self.lane(torch.cat(inputs, dim=-1))
 
     def head(self, features: torch.Tensor, obs: torch.Tensor | None = None, c: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         mean, log_std = self.policy(features).unbind(-1)
@@ -127,8 +146,8 @@ class _GaussianPolicy(nn.Module):
 class TargetPolicy(_GaussianPolicy):
     """π(a|s): θ_target → ω_target. Its input is the state only."""
 
-    def __init__(self, *, n_features: int, config: TrainConfig):
-        super().__init__(n_features=n_features, extra_inputs=0, config=config)
+    def __init__(self, *, n_features: int, config: TrainConfig, lane_inputs: int = 0):
+        super().__init__(n_features=n_features, extra_inputs=0, config=config, lane_inputs=lane_inputs)
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return self.head(self.shared(obs), obs)
@@ -138,8 +157,9 @@ class StylePolicy(_GaussianPolicy):
     """π(a|s,c): θ_style → ω_style([shared features, c]); with the "idm" prior, c sets the
     driver's IDM parameters and ω_style (the residual) sees the shared features only."""
 
-    def __init__(self, *, n_features: int, config: TrainConfig):
-        super().__init__(n_features=n_features, extra_inputs=config.style_dim if config.prior == "none" else 0, config=config, styled=True)
+    def __init__(self, *, n_features: int, config: TrainConfig, lane_inputs: int = 0):
+        super().__init__(n_features=n_features, extra_inputs=config.style_dim if config.prior == "none" else 0, config=config, styled=True,
+                         lane_inputs=lane_inputs)
 
     def forward(self, obs: torch.Tensor, c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return self.styled(self.shared(obs), c, obs)
@@ -209,13 +229,14 @@ class StyleBCNet(nn.Module):
     ``requires_grad`` off: it moves only by the soft update of Eq. 5.
     """
 
-    def __init__(self, *, n_features: int, n_styles: int, config: TrainConfig, with_style: bool):
+    def __init__(self, *, n_features: int, n_styles: int, config: TrainConfig, with_style: bool, lane_head: bool = False):
         super().__init__()
-        self.target = TargetPolicy(n_features=n_features, config=config)
+        lane_inputs = len(LANE_INPUT_COLUMNS) if lane_head else 0
+        self.target = TargetPolicy(n_features=n_features, config=config, lane_inputs=lane_inputs)
         self.style: StylePolicy | None = None
         self.style_table: nn.Embedding | None = None
         if with_style:
-            self.style = StylePolicy(n_features=n_features, config=config)
+            self.style = StylePolicy(n_features=n_features, config=config, lane_inputs=lane_inputs)
             self.style.shared.load_state_dict(self.target.shared.state_dict())
             self.style.shared.requires_grad_(False)
             self.style_table = nn.Embedding(n_styles, config.style_dim)
@@ -224,9 +245,40 @@ class StyleBCNet(nn.Module):
         self.register_buffer("obs_std", torch.ones(n_features))
         self.register_buffer("act_mean", torch.zeros(()))
         self.register_buffer("act_std", torch.ones(()))
+        if lane_head:
+            # The lane-change head's input normalisation, and the log of its class weights
+            # (keep, left, right), which training multiplies the likelihood by and inference
+            # divides out again (lane_log_probs).
+            self.register_buffer("lane_mean", torch.zeros(lane_inputs))
+            self.register_buffer("lane_std", torch.ones(lane_inputs))
+            self.register_buffer("lane_log_weights", torch.zeros(len(LANE_CLASSES)))
         for policy in (self.target, self.style):
             if policy is not None and policy.prior is not None:
                 policy.prior.use_normalisation(self.normalisation)
+
+    @property
+    def has_lane_head(self) -> bool:
+        """Whether the policies have the lane-change head (a table with lane changes)."""
+        return self.target.lane is not None
+
+    def lane_normalisation(self) -> dict[str, torch.Tensor]:
+        """The lane-change head's buffers (empty without the head), for the model file."""
+        return {name: getattr(self, name) for name in ("lane_mean", "lane_std", "lane_log_weights")} if self.has_lane_head else {}
+
+    def set_lane_normalisation(self, lane_raw: np.ndarray, labels: np.ndarray, class_power: float) -> None:
+        """Mean and standard deviation of the training rows' lane features, and the class weights
+        w_k ∝ f_k^−``class_power`` (f_k the share of rows of class k, at least one row), scaled
+        so that the mean weight over the rows is 1."""
+        std = lane_raw.std(axis=0)
+        self.lane_mean.copy_(torch.as_tensor(lane_raw.mean(axis=0)))
+        self.lane_std.copy_(torch.as_tensor(np.where(std > 1e-6, std, 1.0)))
+        share = np.maximum(np.bincount(labels, minlength=len(LANE_CLASSES)), 1) / max(len(labels), 1)
+        weights = share ** -class_power
+        weights /= float((share * weights).sum())
+        self.lane_log_weights.copy_(torch.as_tensor(np.log(weights)))
+
+    def normalise_lane(self, lane_raw: torch.Tensor) -> torch.Tensor:
+        return (lane_raw - self.lane_mean) / self.lane_std
 
     def normalisation(self) -> dict[str, torch.Tensor]:
         return {name: getattr(self, name) for name in ("obs_mean", "obs_std", "act_mean", "act_std")}
@@ -250,11 +302,51 @@ class StyleBCNet(nn.Module):
         return self.style(x, self.style_table(rows))
 
 
-def style_errors(style: StylePolicy, vectors: torch.Tensor, obs: torch.Tensor, act: torch.Tensor, codes: torch.Tensor, n_episodes: int, *, metric: str = "nll") -> torch.Tensor:
+def lane_mask(lane_raw: torch.Tensor, labels: torch.Tensor | None = None) -> torch.Tensor:
+    """The classes open to each row, bool (n, 3): keep always, left/right where that lane exists
+    (raw lane features, LANE_INPUT_COLUMNS' last two), and the recorded class in any case."""
+    open_ = torch.stack([torch.ones_like(lane_raw[:, -2], dtype=torch.bool), lane_raw[:, -2] > 0.5, lane_raw[:, -1] > 0.5], dim=-1)
+    if labels is not None:
+        open_ = open_ | nn.functional.one_hot(labels, len(LANE_CLASSES)).bool()
+    return open_
+
+
+def lane_log_probs(logits: torch.Tensor, mask: torch.Tensor, log_weights: torch.Tensor) -> torch.Tensor:
+    """Calibrated log-probabilities (n, 3) of keep / left / right: the head's logits with the
+    training's class weights divided out (a likelihood weighted by w_k is maximised by q_k ∝ w_k·p_k)
+    and closed classes at −inf."""
+    return torch.log_softmax((logits - log_weights).masked_fill(~mask, -torch.inf), dim=-1)
+
+
+def lane_loss(logits: torch.Tensor, labels: torch.Tensor, mask: torch.Tensor, log_weights: torch.Tensor) -> torch.Tensor:
+    """Per-row training loss of the lane-change head: the categorical NLL of the recorded class
+    among the open ones, weighted by its class weight (nats)."""
+    log_p = torch.log_softmax(logits.masked_fill(~mask, -torch.inf), dim=-1).gather(1, labels[:, None])[:, 0]
+    return -log_weights.exp()[labels] * log_p
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class LaneRows:
+    """The lane-change head's rows as tensors: normalised features (n, 10), classes (n,), open
+    classes (n, 3) and the net's log class weights (3,)."""
+
+    x: torch.Tensor
+    labels: torch.Tensor
+    mask: torch.Tensor
+    log_weights: torch.Tensor
+
+    def take(self, idx: torch.Tensor) -> "LaneRows":
+        return LaneRows(x=self.x[idx], labels=self.labels[idx], mask=self.mask[idx], log_weights=self.log_weights)
+
+
+def style_errors(style: StylePolicy, vectors: torch.Tensor, obs: torch.Tensor, act: torch.Tensor, codes: torch.Tensor, n_episodes: int, *, metric: str = "nll",
+                 lane: LaneRows | None = None) -> torch.Tensor:
     """Mean error of every episode under every style vector, shape (E, len(vectors)) (Eq. 6's criterion).
 
     ``obs`` and ``act`` are normalised; ``codes`` gives each row's episode. ``metric`` "nll" is
     the Gaussian negative log-likelihood (nats per row), "mse" the squared error of the mean.
+    With ``lane`` (the same rows' lane-change data) "nll" is the joint likelihood's: the accel's
+    plus the lane-change head's calibrated categorical NLL of the recorded class.
     """
     if metric not in ("nll", "mse"):
         raise DriverstyleError(f"unknown error metric {metric!r}; choose nll or mse")
@@ -264,6 +356,9 @@ def style_errors(style: StylePolicy, vectors: torch.Tensor, obs: torch.Tensor, a
         for row, c in enumerate(vectors):  # one pass over the data per style vector
             mean, log_std = style.styled(features, c.expand(len(features), -1), obs)
             error = gaussian_nll(mean, log_std, act) if metric == "nll" else (mean - act) ** 2
+            if lane is not None and metric == "nll":
+                log_p = lane_log_probs(style.lane_logits(features, lane.x, c), lane.mask, lane.log_weights)
+                error = error - log_p.gather(1, lane.labels[:, None])[:, 0]
             totals[row].index_add_(0, codes, error)
     counts = torch.bincount(codes, minlength=n_episodes)
     return (totals / counts).T  # NaN for an episode without rows

@@ -12,7 +12,10 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from driverstyle.types import GAP_RANGE, TableError
+from driverstyle.types import (
+    GAP_RANGE, LANE_CHANGE_COLUMN, LANE_SIDES, NEIGHBOUR_ROLES, TableError, lane_exists_column, neighbour_gap_column,
+    neighbour_speed_column,
+)
 
 #: Per-row feature names, in order; a history repeats them for each earlier row.
 FEATURE_NAMES: tuple[str, ...] = ("speed", "gap", "relative_speed", "has_leader")
@@ -51,6 +54,64 @@ def features_from_arrays(speed, gap, leader_speed) -> np.ndarray:
         axis=-1,
     )
     return per_row.reshape(len(speed), -1).astype(np.float32)
+
+
+#: The lane-change head's classes, in the order of its outputs, as ``lane_change`` values:
+#: keep (0), left (+1), right (−1).
+LANE_CLASSES: tuple[int, ...] = (0, 1, -1)
+#: The lane-change head's own inputs (besides the car-following observation), table columns in
+#: order: per side and role the neighbour's gap (m) and relative speed (m/s), then whether each
+#: side's lane exists.
+LANE_INPUT_COLUMNS: tuple[str, ...] = (
+    *(name for side in LANE_SIDES for role in NEIGHBOUR_ROLES
+      for name in (neighbour_gap_column(side, role), neighbour_speed_column(side, role))),
+    *(lane_exists_column(side) for side in LANE_SIDES),
+)
+
+
+def lane_features_from_arrays(neighbours: np.ndarray) -> np.ndarray:
+    """The lane-change head's inputs, float32 ``(n, 10)``, from ``neighbours`` ``(n, 10)``: the
+    table's values in :data:`LANE_INPUT_COLUMNS` order (gap m, relative speed m/s, NaN where the
+    lane or the neighbour is absent; then the lane-exists flags). A NaN or beyond-GAP_RANGE gap
+    reads 200 m with relative speed 0 (no neighbour), as the car-following ``gap`` does; a
+    negative gap (the neighbour alongside) is kept: it says the lane is blocked there."""
+    raw = np.asarray(neighbours, dtype=np.float64)
+    if raw.ndim != 2 or raw.shape[1] != len(LANE_INPUT_COLUMNS):
+        raise TableError(f"lane-change inputs must have shape (n, {len(LANE_INPUT_COLUMNS)}) ({', '.join(LANE_INPUT_COLUMNS)}); got {raw.shape}")
+    out = np.empty_like(raw)
+    n_pairs = (len(LANE_INPUT_COLUMNS) - len(LANE_SIDES)) // 2
+    for k in range(n_pairs):
+        gap, speed = raw[:, 2 * k], raw[:, 2 * k + 1]
+        with np.errstate(invalid="ignore"):
+            present = np.isfinite(gap) & np.isfinite(speed) & (gap <= GAP_RANGE)
+        out[:, 2 * k] = np.where(present, gap, GAP_RANGE)
+        out[:, 2 * k + 1] = np.where(present, speed, 0.0)
+    flags = raw[:, 2 * n_pairs:]
+    out[:, 2 * n_pairs:] = np.where(np.isfinite(flags), flags, 0.0) != 0
+    return out.astype(np.float32)
+
+
+def lane_features_from_table(table: pd.DataFrame) -> np.ndarray:
+    """The lane-change head's inputs for every row of ``table`` (:func:`lane_features_from_arrays`);
+    raises :class:`TableError` naming the missing columns."""
+    missing = [c for c in LANE_INPUT_COLUMNS if c not in table.columns]
+    if missing:
+        raise TableError(f"the table lacks column(s) {', '.join(missing)} that the lane-change head reads; record it with "
+                         "'generate --scenario lane_changing' or import it from FCD, NGSIM (--episodes vehicles) or levelX")
+    return lane_features_from_arrays(np.column_stack([table[c].to_numpy(dtype=np.float64) for c in LANE_INPUT_COLUMNS]))
+
+
+def lane_labels_from_table(table: pd.DataFrame) -> np.ndarray:
+    """Class of each row for the lane-change head (index into :data:`LANE_CLASSES`), int64."""
+    if LANE_CHANGE_COLUMN not in table.columns:
+        raise TableError(f"the table lacks column {LANE_CHANGE_COLUMN} that the lane-change head learns from")
+    values = np.sign(np.nan_to_num(table[LANE_CHANGE_COLUMN].to_numpy(dtype=np.float64))).astype(np.int64)
+    return np.select([values > 0, values < 0], [1, 2], 0).astype(np.int64)
+
+
+def has_lane_changes(table: pd.DataFrame) -> bool:
+    """Whether ``table`` has a non-trivial ``lane_change`` column (some row starts a lane change)."""
+    return LANE_CHANGE_COLUMN in table.columns and bool((np.nan_to_num(table[LANE_CHANGE_COLUMN].to_numpy(dtype=np.float64)) != 0).any())
 
 
 def episode_codes(table: pd.DataFrame) -> tuple[np.ndarray, pd.DataFrame]:

@@ -32,7 +32,10 @@ from tqdm.auto import tqdm
 
 from driverstyle.desired_speed import table_reference_speed
 from driverstyle.learn.model import ALGOS, TABLE_ALGOS, StyleBCModel, StyleBCNet, TrainConfig, beta_nll, style_errors
-from driverstyle.learn.observation import episode_codes, features_from_table
+from driverstyle.learn.networks import LaneRows, lane_loss, lane_mask
+from driverstyle.learn.observation import (
+    episode_codes, features_from_table, has_lane_changes, lane_features_from_table, lane_labels_from_table,
+)
 from driverstyle.table import table_sha256
 from driverstyle.types import IDM_COLUMNS, DriverstyleError
 from driverstyle.table import validate_table
@@ -51,10 +54,15 @@ class TrainingData:
     episode_codes: np.ndarray  # int64 (n,), index into episode_keys
     episode_keys: pd.DataFrame  # (driver_id, episode_id) per episode
     episode_driver: np.ndarray  # int64 (E,), driver code of each episode
+    lane_obs: np.ndarray | None = None  # float32 (n, 10), the lane-change head's raw inputs; None: no head
+    lane_labels: np.ndarray | None = None  # int64 (n,), class per row (index into LANE_CLASSES)
 
     @classmethod
-    def from_table(cls, table: pd.DataFrame, *, history: int) -> "TrainingData":
+    def from_table(cls, table: pd.DataFrame, *, history: int, lane_head: bool = False) -> "TrainingData":
         obs = features_from_table(table, history=history)
+        # Read before anything else, so that a table without the neighbour columns fails first.
+        lane_obs = lane_features_from_table(table) if lane_head else None
+        lane_labels = lane_labels_from_table(table) if lane_head else None
         act = table["accel"].to_numpy(dtype=np.float64)
         keep = np.isfinite(act)
         if not keep.any():
@@ -70,14 +78,18 @@ class TrainingData:
             episode_codes=codes,
             episode_keys=keys,
             episode_driver=np.searchsorted(np.asarray(driver_ids, dtype=object), keys["driver_id"].to_numpy(dtype=object)).astype(np.int64),
+            lane_obs=None if lane_obs is None else lane_obs[keep],
+            lane_labels=None if lane_labels is None else lane_labels[keep],
         )
 
 
 class StyleBCTrainer:
     """Algorithm 1, steps 3–5, on minibatches of rows held as full tensors on the device."""
 
-    def __init__(self, *, net: StyleBCNet, obs: torch.Tensor, act: torch.Tensor, codes: torch.Tensor, style_rows: torch.Tensor | None, config: TrainConfig, generator: torch.Generator):
+    def __init__(self, *, net: StyleBCNet, obs: torch.Tensor, act: torch.Tensor, codes: torch.Tensor, style_rows: torch.Tensor | None, config: TrainConfig, generator: torch.Generator,
+                 lane: LaneRows | None = None):
         self.net = net
+        self.lane = lane  # the lane-change head's rows (None: no head)
         self.obs = obs  # normalised, (n, n_features)
         self.act = act  # normalised, (n,)
         self.codes = codes  # episode of each row, (n,)
@@ -97,9 +109,16 @@ class StyleBCTrainer:
         C gets ``n_rows`` vectors; ``episode_rows[e]`` is the row of episode e.
         """
         device = torch.device(config.device)
-        net = StyleBCNet(n_features=data.obs.shape[1], n_styles=n_rows, config=config, with_style=with_style)
+        net = StyleBCNet(n_features=data.obs.shape[1], n_styles=n_rows, config=config, with_style=with_style, lane_head=data.lane_obs is not None)
         net.set_normalisation(data.obs, data.act)
+        lane = None
+        if data.lane_obs is not None:
+            net.set_lane_normalisation(data.lane_obs, data.lane_labels, config.lane_class_power)
         net.to(device)
+        if data.lane_obs is not None:
+            raw = torch.as_tensor(data.lane_obs, device=device)
+            labels = torch.as_tensor(data.lane_labels, device=device)
+            lane = LaneRows(x=net.normalise_lane(raw), labels=labels, mask=lane_mask(raw, labels), log_weights=net.lane_log_weights)
         codes = torch.as_tensor(data.episode_codes, device=device)
         return cls(
             net=net,
@@ -109,6 +128,7 @@ class StyleBCTrainer:
             style_rows=episode_rows.to(device)[codes] if with_style else None,
             config=config,
             generator=torch.Generator().manual_seed(seed),
+            lane=lane,
         )
 
     def set_style_table(self, vectors: torch.Tensor) -> None:
@@ -126,27 +146,44 @@ class StyleBCTrainer:
 
     def restart_style(self, n_rows: int) -> None:
         """Fresh ω_style and a fresh random C of ``n_rows`` vectors, with fresh optimisers (θ_style is kept)."""
-        for layer in self.net.style.policy:
-            if isinstance(layer, nn.Linear):
-                layer.reset_parameters()
+        for head in (self.net.style.policy, self.net.style.lane or ()):
+            for layer in head:
+                if isinstance(layer, nn.Linear):
+                    layer.reset_parameters()
         self.style_opt = torch.optim.Adam(self.net.style.omega(), lr=self.config.lr, fused=True)
         self.set_style_table(torch.randn(n_rows, self.config.style_dim, device=self.obs.device) * self.config.style_init_std)
 
     def step(self, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """One Algorithm-1 step on rows ``idx``; returns the (target, style) losses, detached."""
         obs, act = self.obs[idx], self.act[idx]
+        lane = None if self.lane is None else self.lane.take(idx)
         # Eq. 4: the target policy sees the state only.
-        mean, log_std = self.net.target(obs)
+        if lane is None:
+            mean, log_std = self.net.target(obs)
+        else:  # the joint likelihood: the lane-change head shares θ_target's features
+            features = self.net.target.shared(obs)
+            mean, log_std = self.net.target.head(features, obs)
+            target_lane = lane_loss(self.net.target.lane_logits(features, lane.x), lane.labels, lane.mask, lane.log_weights)
         if self.net.style is None:
-            loss = beta_nll(mean, log_std, act, self.config.nll_beta).mean()
+            loss = beta_nll(mean, log_std, act, self.config.nll_beta)
+            loss = (loss if lane is None else loss + target_lane).mean()
             self.target_opt.zero_grad(set_to_none=False)
             loss.backward()
             self.target_opt.step()
             return loss.detach(), None
         # Eq. 2–3: the style policy's gradient reaches c and ω_style only (θ_style has
         # requires_grad off). One NLL evaluation serves both policies, stacked.
-        style_mean, style_log_std = self.net.style(obs, self.net.style_table(self.style_rows[idx]))
-        losses = beta_nll(torch.stack([mean, style_mean]), torch.stack([log_std, style_log_std]), act, self.config.nll_beta).mean(dim=1)
+        c = self.net.style_table(self.style_rows[idx])
+        if lane is None:
+            style_mean, style_log_std = self.net.style(obs, c)
+        else:
+            style_features = self.net.style.shared(obs)
+            style_mean, style_log_std = self.net.style.styled(style_features, c, obs)
+            style_lane = lane_loss(self.net.style.lane_logits(style_features, lane.x, c), lane.labels, lane.mask, lane.log_weights)
+        losses = beta_nll(torch.stack([mean, style_mean]), torch.stack([log_std, style_log_std]), act, self.config.nll_beta)
+        if lane is not None:
+            losses = losses + torch.stack([target_lane, style_lane])
+        losses = losses.mean(dim=1)
         optimisers = (self.target_opt, self.style_opt, self.table_opt)
         for opt in optimisers:
             opt.zero_grad(set_to_none=False)
@@ -194,7 +231,8 @@ def assign_episodes(errors: torch.Tensor) -> torch.Tensor:
     return rows
 
 
-def group_episodes(net: StyleBCNet, obs: torch.Tensor, act: torch.Tensor, codes: torch.Tensor, n_styles: int, rng: np.random.Generator, *, max_probes: int = 128) -> torch.Tensor:
+def group_episodes(net: StyleBCNet, obs: torch.Tensor, act: torch.Tensor, codes: torch.Tensor, n_styles: int, rng: np.random.Generator, *, max_probes: int = 128,
+                   lane: LaneRows | None = None) -> torch.Tensor:
     """Starting style row (0..N-1) of every episode, from the per-episode vectors of the warm-up.
 
     Every episode is scored under (up to ``max_probes``) episode vectors by Eq. 6's criterion,
@@ -205,7 +243,7 @@ def group_episodes(net: StyleBCNet, obs: torch.Tensor, act: torch.Tensor, codes:
     vectors = net.style_table.weight.detach()
     n_episodes = len(vectors)  # one warm-up vector per episode
     probes = torch.as_tensor(np.sort(rng.permutation(n_episodes)[: max(max_probes, n_styles)]), device=vectors.device)
-    errors = style_errors(net.style, vectors[probes], obs, act, codes, n_episodes).cpu().numpy().astype(np.float64)
+    errors = style_errors(net.style, vectors[probes], obs, act, codes, n_episodes, lane=lane).cpu().numpy().astype(np.float64)
     regret = errors - errors.min(axis=1, keepdims=True)
     regret /= np.maximum(np.median(regret, axis=1, keepdims=True), 1e-12)
     medoids = k_medoids(regret, n_styles)
@@ -272,7 +310,9 @@ def train(table: pd.DataFrame, *, algo: str = "stylebc", n_styles: int | None = 
         raise DriverstyleError(f"n_styles={n_styles!r}: give a positive number of styles, and only with algo 'stylebc'")
     if n_styles is not None and config.warmup_epochs >= config.epochs:
         raise DriverstyleError(f"n_styles needs warmup_epochs ({config.warmup_epochs}) below epochs ({config.epochs})")
-    data = TrainingData.from_table(table, history=config.history)
+    # The lane-change head: on for a table with lane changes unless config says otherwise.
+    lane_head = has_lane_changes(table) if config.lane_changes is None else config.lane_changes
+    data = TrainingData.from_table(table, history=config.history, lane_head=lane_head)
     if n_styles is not None and n_styles > len(data.episode_keys):
         # Each style vector is chosen by at least one episode; more vectors than episodes stay untrained.
         raise DriverstyleError(f"n_styles={n_styles} is more than the table's {len(data.episode_keys)} episodes: give at most {len(data.episode_keys)}")
@@ -320,11 +360,11 @@ def _fit(data: TrainingData, *, algo: str, n_styles: int | None, config: TrainCo
         net, obs, act, codes = trainer.net, trainer.obs, trainer.act, trainer.codes
         episode_rows = episode_rows.to(codes.device)
 
-        errors = lambda: style_errors(net.style, net.style_table.weight, obs, act, codes, n_episodes)  # noqa: E731
+        errors = lambda: style_errors(net.style, net.style_table.weight, obs, act, codes, n_episodes, lane=trainer.lane)  # noqa: E731
         bar = tqdm(range(config.epochs), desc=label, unit="epoch", disable=not progress)
         for epoch in bar:
             if reselect and epoch == warmup:
-                episode_rows = group_episodes(net, obs, act, codes, n_styles, np.random.default_rng(seed))
+                episode_rows = group_episodes(net, obs, act, codes, n_styles, np.random.default_rng(seed), lane=trainer.lane)
                 # The style policy learns the N groups afresh rather than from the per-episode vectors.
                 trainer.restart_style(n_styles)
             elif reselect and epoch > warmup and (epoch - warmup) % config.reselect_epochs == 0:

@@ -1,0 +1,84 @@
+"""Validation of the lane-change head's class weighting (``TrainConfig.lane_class_power``).
+
+Splits a ``lane_changing`` table by episode (each driver's last episode validates, the others
+train), trains Style BC (and BC) per setting, and prints on the validation episodes, open loop:
+
+- ``nll``: the head's calibrated categorical NLL of the recorded keep/left/right per row (nats,
+  ×1000), Style BC with each row's own driver;
+- ``rate``: the expected lane changes per km, Σ_rows (1 − p_keep) over the km driven, per style,
+  against the experts' recorded rate on the same episodes;
+- ``lift``: the mean change probability on the rows where the expert started a change over the
+  mean on the other rows (how well the head tells the moments apart; 1 is blind).
+
+    python benchmarks/lane_head_validation.py TABLE.parquet [--powers 0 0.5 1] [--prior none|idm]
+                                              [--epochs N] [--seed 0] [--algo stylebc|bc]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from dataclasses import replace
+
+import numpy as np
+import pandas as pd
+
+from driverstyle.lanes import lane_change_stats
+from driverstyle.learn.observation import episode_codes, features_from_table, lane_features_from_table, lane_labels_from_table
+from driverstyle.learn.recipe import default_config
+from driverstyle.learn.train import train
+from driverstyle.table import read_table
+
+
+def split_by_episode(table: pd.DataFrame) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Each driver's last episode (by episode id) validates; the others train."""
+    _, keys = episode_codes(table)
+    last = keys.groupby("driver_id")["episode_id"].max()
+    is_val = table["episode_id"].astype(str).to_numpy() == last.reindex(table["driver_id"].astype(str)).to_numpy()
+    return table[~is_val].reset_index(drop=True), table[is_val].reset_index(drop=True)
+
+
+def head_figures(model, val: pd.DataFrame) -> dict:
+    """Open-loop figures of the head on ``val`` (see the module docstring)."""
+    index = model.lookup(val["driver_id"].astype(str)) if model.uses_styles else None
+    probs = model.lane_change_probs(features_from_table(val, history=model.config.history), lane_features_from_table(val), index)
+    labels = lane_labels_from_table(val)
+    nll = float(-np.log(np.maximum(probs[np.arange(len(val)), labels], 1e-12)).mean())
+    change = 1.0 - probs[:, 0]
+    moved = labels != 0
+    lift = float(change[moved].mean() / change[~moved].mean()) if moved.any() else float("nan")
+    stats = {r["group"]: r for r in lane_change_stats(val, by="style")}
+    rates = {}
+    for style, r in stats.items():
+        rows = (val["style"].astype(str) == style).to_numpy()
+        rates[style] = (float(change[rows].sum()) / r["km"], r["per_km"])
+    return {"nll": nll, "lift": lift, "rates": rates}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("table")
+    ap.add_argument("--powers", type=float, nargs="+", default=[0.0, 0.5, 1.0])
+    ap.add_argument("--prior", default=None)
+    ap.add_argument("--epochs", type=int, default=None)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--algo", default="stylebc")
+    args = ap.parse_args()
+    table = read_table(args.table)
+    fit, val = split_by_episode(table)
+    given = {k: v for k, v in (("prior", args.prior), ("epochs", args.epochs), ("seed", args.seed)) if v is not None}
+    base = default_config(fit, algo=args.algo, **given)
+    print(f"{args.table}: {len(fit)} training rows, {len(val)} validation rows; {args.algo}, prior {base.prior}, {base.epochs} epochs, seed {args.seed}")
+    for power in args.powers:
+        start = time.perf_counter()
+        model = train(fit, algo=args.algo, config=replace(base, lane_class_power=power, lane_changes=True), progress=False)
+        f = head_figures(model, val)
+        rates = "  ".join(f"{s} {p:.2f}/{e:.2f}" for s, (p, e) in sorted(f["rates"].items()))
+        print(f"power {power:g}: nll {1000 * f['nll']:.2f} mnats/row, lift {f['lift']:.1f}, per km learned/expert: {rates} "
+              f"({time.perf_counter() - start:.0f} s)", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,134 @@
+"""The lane-change head (issue 20 §2): a keep/left/right head beside the accel head, learned by
+Style BC, BC and the physics-informed policy on a real ``lane_changing`` recording, in the model
+file, and refused on a table without the neighbour columns."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from driverstyle.learn.model import TrainConfig, load, save
+from driverstyle.learn.observation import (
+    LANE_CLASSES, LANE_INPUT_COLUMNS, features_from_table, has_lane_changes, lane_features_from_arrays, lane_features_from_table,
+)
+from driverstyle.learn.train import train
+from driverstyle.types import DriverstyleError, TableError
+
+DATA = Path(__file__).parent / "data"
+SMALL = dict(shared_sizes=(32,), policy_sizes=(16,), epochs=40, batch_size=128, seed=0)
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    """One aggressive and one keep_speed driver, 2 × 30 s each, of generate --scenario lane_changing (SUMO)."""
+    from driverstyle.generate import generate
+
+    table = generate(scenario="lane_changing", styles=["aggressive", "keep_speed"], drivers_per_style=1, episodes=2,
+                     duration=30.0, seed=0, progress=False).table
+    assert has_lane_changes(table), "the recording must hold lane changes for these tests to mean anything"
+    return table
+
+
+@pytest.fixture(scope="module")
+def stylebc(recording):
+    return train(recording, config=TrainConfig(**SMALL), progress=False)
+
+
+def _inputs(table):
+    return features_from_table(table), lane_features_from_table(table)
+
+
+def test_lane_features_read_absent_neighbours_as_200_m_and_keep_alongside_negative():
+    raw = np.full((2, len(LANE_INPUT_COLUMNS)), np.nan)
+    raw[:, -2:] = [[1, 0], [0, 1]]
+    raw[1, 0:2] = [-1.5, 2.0]  # left leader alongside
+    out = lane_features_from_arrays(raw)
+    assert out[0, 0] == 200.0 and out[0, 1] == 0.0 and out[1, 0] == -1.5 and out[1, 1] == 2.0
+    assert list(out[:, -2]) == [1.0, 0.0] and list(out[:, -1]) == [0.0, 1.0]
+
+
+def test_stylebc_learns_the_head_and_the_style_vector_carries_the_rate(recording, stylebc):
+    assert stylebc.has_lane_head
+    features, lanes = _inputs(recording)
+    index = stylebc.lookup(recording["driver_id"])
+    probs = stylebc.lane_change_probs(features, lanes, index)
+    assert probs.shape == (len(recording), 3) and np.allclose(probs.sum(axis=1), 1.0)
+    # A side with no lane is never chosen.
+    assert (probs[~recording["left_lane_exists"].to_numpy(), 1] == 0).all()
+    assert (probs[~recording["right_lane_exists"].to_numpy(), 2] == 0).all()
+    # The same rows, as each driver: the aggressive driver's vector changes lanes more often
+    # than the keep_speed driver's, who never did.
+    as_driver = {d: (1 - stylebc.lane_change_probs(features, lanes, stylebc.driver_index(d))[:, 0]).mean() for d in stylebc.driver_ids}
+    aggressive = next(d for d in as_driver if d.startswith("aggressive"))
+    keep = next(d for d in as_driver if d.startswith("keep_speed"))
+    assert as_driver[aggressive] > 2 * as_driver[keep]
+    # Eq. 6's criterion is the joint likelihood: it reads the lane-change columns too.
+    errors = stylebc.episode_errors(recording)
+    assert errors.shape == (4, 2) and np.isfinite(errors.to_numpy()).all()
+    with pytest.raises(TableError, match="left_leader_gap"):
+        stylebc.episode_errors(recording.drop(columns="left_leader_gap"))
+
+
+def test_decisions_are_seeded_draws_of_the_probabilities(recording, stylebc):
+    features, lanes = _inputs(recording)
+    index = stylebc.lookup(recording["driver_id"])
+    first = stylebc.decide_lane_changes(features, lanes, index, rng=np.random.default_rng(7))
+    again = stylebc.decide_lane_changes(features, lanes, index, rng=np.random.default_rng(7))
+    assert set(np.unique(first)) <= set(LANE_CLASSES) and (first == again).all()
+    # Draws follow the probabilities: over many draws of every row, the share of changes is
+    # the mean change probability.
+    probs = stylebc.lane_change_probs(features, lanes, index)
+    many = np.concatenate([stylebc.decide_lane_changes(features, lanes, index, rng=np.random.default_rng(s)) for s in range(20)])
+    assert (many != 0).mean() == pytest.approx((1 - probs[:, 0]).mean(), rel=0.5, abs=2e-3)
+
+
+def test_the_model_file_keeps_the_head(recording, stylebc, tmp_path):
+    path = tmp_path / "lc.pt"
+    save(stylebc, path)
+    again = load(path)
+    features, lanes = _inputs(recording)
+    index = stylebc.lookup(recording["driver_id"])
+    assert again.has_lane_head
+    np.testing.assert_allclose(again.lane_change_probs(features, lanes, index), stylebc.lane_change_probs(features, lanes, index), atol=1e-6)
+    np.testing.assert_allclose(again.act(features, index), stylebc.act(features, index), atol=1e-6)
+
+
+def test_old_model_files_load_without_a_head():
+    old = load(DATA / "model_prior_normalisation_copy.pt")
+    assert not old.has_lane_head
+    with pytest.raises(DriverstyleError, match="no lane-change head"):
+        old.lane_change_probs(np.zeros((1, old.n_features)), np.zeros((1, len(LANE_INPUT_COLUMNS))))
+
+
+@pytest.mark.parametrize("algo, prior", [("bc", "none"), ("stylebc", "idm")])
+def test_bc_and_the_physics_informed_policy_learn_the_head_too(recording, algo, prior):
+    config = TrainConfig(**SMALL, prior=prior, style_dim=5 if prior == "idm" else 8)
+    model = train(recording, algo=algo, config=config, progress=False)
+    features, lanes = _inputs(recording)
+    index = model.lookup(recording["driver_id"]) if model.uses_styles else None
+    probs = model.lane_change_probs(features, lanes, index)
+    labels = recording["lane_change"].to_numpy()
+    # Told apart: the rows where the expert started a change get a higher change probability.
+    assert (1 - probs[labels != 0, 0]).mean() > 2 * (1 - probs[labels == 0, 0]).mean()
+
+
+def test_a_table_without_lane_changes_gets_no_head(recording):
+    kept = recording.assign(lane_change=0)
+    assert not train(kept, config=TrainConfig(**{**SMALL, "epochs": 1}), progress=False).has_lane_head
+
+
+def test_the_head_forced_on_a_table_without_neighbour_columns_is_refused(recording, tmp_path, capsys):
+    from driverstyle.cli import main
+
+    bare = recording.drop(columns=["left_leader_gap", "right_follower_rel_speed"])
+    with pytest.raises(TableError, match="left_leader_gap, right_follower_rel_speed"):
+        train(bare, config=TrainConfig(**SMALL, lane_changes=True), progress=False)
+    path = tmp_path / "bare.parquet"
+    bare.to_parquet(path)
+    assert main(["train", str(path), "--out", str(tmp_path / "m.pt"), "--lane-changes", "--epochs", "1", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "left_leader_gap" in err and "right_follower_rel_speed" in err and "\n" not in err
+    assert not (tmp_path / "m.pt").exists()
