@@ -1,14 +1,23 @@
-"""Lane-change demonstrations per style (issue 20 §1; later sessions extend it with §2–5).
+"""Lane-change demonstrations per style and their learned clones (issue 20 §1–3).
 
 Records ``generate --scenario lane_changing`` (default: the built-in styles, 4 drivers × 4
 episodes per style) and prints, per style: lane changes per km (left / right), the median
 accepted lead and lag gaps (to the new leader and follower in the target lane, on the step a
 change starts), the share of time in the right lane and collisions. Checks the order of
 lane-change rate aggressive > conservative > keep_speed, keep_speed making none, and 0
-collisions; exits 1 when one fails.
+collisions.
+
+Then (``--rollouts N``, default 10; 0 skips it) learns Style BC and BC from the table with
+``train``'s defaults (both with the lane-change head) and drives every driver ``N`` times on
+fresh traffic (``drive --scenario lane_changing``, other seeds than the demonstrations), the
+learned decisions applied through libsumo under SUMO's safety check. Per style it prints the
+same figures and checks Style BC's lane changes per km within ±20 % of the experts', its
+median accepted lead and lag gaps within ±15 %, the order kept and 0 collisions; BC, which has
+no style vector, is shown beside it. Exits 1 when a check fails.
 
     python benchmarks/lane_changes.py [--drivers-per-style 4] [--episodes 4] [--duration 60]
                                       [--seed 0] [--style-file F.toml] [--table OUT.parquet]
+                                      [--rollouts 10] [--demos IN.parquet] [--prior none|idm]
 """
 
 from __future__ import annotations
@@ -20,7 +29,7 @@ import time
 
 from driverstyle.generate import generate
 from driverstyle.lanes import lane_change_stats
-from driverstyle.table import write_table
+from driverstyle.table import read_table, write_table
 
 ORDER = ("aggressive", "conservative", "keep_speed")
 
@@ -34,26 +43,95 @@ def main() -> int:
     ap.add_argument("--style-file", default=None, help="styles to use instead of the built-in ones")
     ap.add_argument("--table", default=None, help="also write the demonstrations here")
     ap.add_argument("--json", action="store_true", help="print the figures as JSON")
+    ap.add_argument("--rollouts", type=int, default=10, help="rollouts per driver of the learned clones (0: none)")
+    ap.add_argument("--demos", default=None, help="read the demonstrations from this table instead of recording them")
+    ap.add_argument("--prior", choices=("none", "idm"), default=None, help="the learned policies' prior (default: train's for the table)")
     args = ap.parse_args()
 
     start = time.perf_counter()
-    result = generate(scenario="lane_changing", style_file=args.style_file, drivers_per_style=args.drivers_per_style,
-                      episodes=args.episodes, duration=args.duration, seed=args.seed, progress=False)
+    if args.demos:
+        table = read_table(args.demos)
+    else:
+        table = generate(scenario="lane_changing", style_file=args.style_file, drivers_per_style=args.drivers_per_style,
+                         episodes=args.episodes, duration=args.duration, seed=args.seed, progress=False).table
     elapsed = time.perf_counter() - start
     if args.table:
-        write_table(result.table, args.table)
-    rows = lane_change_stats(result.table, by="style")
-    if args.json:
-        print(json.dumps(rows, indent=2))
-    else:
+        write_table(table, args.table)
+    rows = lane_change_stats(table, by="style")
+    figures = {"experts": rows}
+    if not args.json:
         print(f"generate --scenario lane_changing: {args.drivers_per_style} drivers x {args.episodes} episodes x "
-              f"{args.duration:g} s per style, seed {args.seed} ({elapsed:.0f} s)")
-        print(f"{'style':<14}{'km':>7}{'changes':>9}{'L/R':>8}{'per km':>8}{'lead gap':>10}{'lag gap':>9}{'right lane':>12}{'collisions':>12}")
-        gap = lambda v, width: f"{'-' if v != v else f'{v:.1f}m':>{width}}"  # noqa: E731 - NaN: no such change
-        for r in rows:
-            print(f"{r['group']:<14}{r['km']:>7.1f}{r['lane_changes']:>9}{r['left']:>4}/{r['right']:<3}{r['per_km']:>8.2f}"
-                  f"{gap(r['lead_gap'], 10)}{gap(r['lag_gap'], 9)}{r['right_lane_share']:>12.0%}{r['collisions']:>12}")
+              f"{args.duration:g} s per style, seed {args.seed} ({elapsed:.0f} s)" + (f", read from {args.demos}" if args.demos else ""))
+        _print_rows(rows)
     by = {r["group"]: r for r in rows}
+    failures = _expert_checks(rows, by)
+    if args.rollouts:
+        failures += _learned(table, by, args, figures)
+    if args.json:
+        print(json.dumps(figures, indent=2))
+    for f in failures:
+        print(f"FAIL: {f}")
+    if not failures:
+        print("OK: every check passed")
+    return 1 if failures else 0
+
+
+def _print_rows(rows: list[dict]) -> None:
+    print(f"{'style':<14}{'km':>7}{'changes':>9}{'L/R':>8}{'per km':>8}{'lead gap':>10}{'lag gap':>9}{'right lane':>12}{'collisions':>12}")
+    gap = lambda v, width: f"{'-' if v != v else f'{v:.1f}m':>{width}}"  # noqa: E731 - NaN: no such change
+    for r in rows:
+        print(f"{r['group']:<14}{r['km']:>7.1f}{r['lane_changes']:>9}{r['left']:>4}/{r['right']:<3}{r['per_km']:>8.2f}"
+              f"{gap(r['lead_gap'], 10)}{gap(r['lag_gap'], 9)}{r['right_lane_share']:>12.0%}{r['collisions']:>12}")
+
+
+def _learned(table, experts: dict, args, figures: dict) -> list[str]:
+    """Style BC and BC learned from ``table`` with train's defaults, each driver driven
+    ``args.rollouts`` times on fresh traffic; the checks of the module docstring."""
+    from driverstyle.drive import drive
+    from driverstyle.learn.recipe import default_config, learn
+
+    failures = []
+    for algo in ("stylebc", "bc"):
+        start = time.perf_counter()
+        given = {} if args.prior is None else {"prior": args.prior}
+        model = learn(table, algo=algo, config=default_config(table, algo=algo, **given), progress=False)
+        trained = time.perf_counter() - start
+        # Other seeds than the demonstrations' (generate's episode seeds come from --seed).
+        result = drive(model, all_drivers=True, scenario="lane_changing", episodes=args.rollouts, duration=args.duration,
+                       seed=args.seed + 1000, progress=False)
+        rows = lane_change_stats(result.table, by="style")
+        figures[algo] = rows
+        if not args.json:
+            print(f"\n{algo} ({model.config.prior} prior, lane-change head {'on' if model.has_lane_head else 'off'}; trained in {trained:.0f} s), "
+                  f"{args.rollouts} rollouts x {args.duration:g} s per driver on fresh traffic ({time.perf_counter() - start - trained:.0f} s), "
+                  f"{result.collisions} collisions:")
+            _print_rows(rows)
+        if result.collisions:
+            failures.append(f"{algo}: {result.collisions} collision(s)")
+        if algo != "stylebc":
+            continue
+        by = {r["group"]: r for r in rows}
+        for style, expert in experts.items():
+            mine = by.get(style)
+            if mine is None:
+                failures.append(f"stylebc drove no {style} driver")
+                continue
+            if expert["per_km"] == 0:
+                if mine["lane_changes"]:
+                    failures.append(f"stylebc {style}: {mine['lane_changes']} lane change(s) where the experts made none")
+            elif abs(mine["per_km"] / expert["per_km"] - 1) > 0.20:
+                failures.append(f"stylebc {style}: {mine['per_km']:.2f} lane changes/km, not within 20 % of the experts' {expert['per_km']:.2f}")
+            for key in ("lead_gap", "lag_gap"):
+                if expert[key] == expert[key] and not abs(mine[key] / expert[key] - 1) <= 0.15:
+                    failures.append(f"stylebc {style}: median accepted {key.replace('_', ' ')} {mine[key]:.1f} m, not within 15 % of the experts' {expert[key]:.1f} m")
+        present = [s for s in ORDER if s in by]
+        for faster, slower in zip(present, present[1:]):
+            if not by[faster]["per_km"] > by[slower]["per_km"]:
+                failures.append(f"stylebc: lane-change rate {faster} {by[faster]['per_km']:.2f}/km is not above {slower} {by[slower]['per_km']:.2f}/km")
+    return failures
+
+
+def _expert_checks(rows: list[dict], by: dict) -> list[str]:
     failures = []
     if sum(r["collisions"] for r in rows):
         failures.append(f"{sum(r['collisions'] for r in rows)} collision row(s)")
@@ -63,11 +141,7 @@ def main() -> int:
             failures.append(f"lane-change rate {faster} {by[faster]['per_km']:.2f}/km is not above {slower} {by[slower]['per_km']:.2f}/km")
     if "keep_speed" in by and by["keep_speed"]["lane_changes"]:
         failures.append(f"keep_speed made {by['keep_speed']['lane_changes']} discretionary lane change(s)")
-    for f in failures:
-        print(f"FAIL: {f}")
-    if not failures:
-        print(f"OK: order {' > '.join(present)} kept, keep_speed made none, 0 collisions")
-    return 1 if failures else 0
+    return [f"experts: {f}" for f in failures]
 
 
 if __name__ == "__main__":

@@ -19,7 +19,7 @@ from tqdm.auto import tqdm
 
 from driverstyle.generate import episode_seed
 from driverstyle.learn.model import MeanPolicy
-from driverstyle.learn.observation import features_from_arrays
+from driverstyle.learn.observation import LANE_INPUT_COLUMNS, features_from_arrays, lane_features_from_arrays
 from driverstyle.scenario import DEFAULT_SCENARIO, EpisodeSpec, load_scenario
 from driverstyle.sim.base import FollowerState, run_episode
 from driverstyle.sim.sumo import SumoSim
@@ -33,9 +33,14 @@ class PolicyController:
     Keeps the last ``history`` states so observations with history match the training table's.
     """
 
-    def __init__(self, model, driver_index: np.ndarray, *, sample: bool = False, rng: np.random.Generator | None = None) -> None:
-        """``driver_index``: each vehicle's driver (:meth:`StyleBCModel.lookup`; −1 the population policy)."""
+    def __init__(self, model, driver_index: np.ndarray, *, sample: bool = False, rng: np.random.Generator | None = None,
+                 lane_rng: np.random.Generator | None = None) -> None:
+        """``driver_index``: each vehicle's driver (:meth:`StyleBCModel.lookup`; −1 the population policy).
+        ``lane_rng``: draws the learned lane-change decisions of a model with the lane-change head
+        (:meth:`lane_changes`); None: the model's lane changes are not applied."""
         self.model = model
+        self.lane_rng = lane_rng if getattr(model, "has_lane_head", False) else None
+        self._features: np.ndarray | None = None  # the last observation, which lane_changes shares
         self.driver_index = np.asarray(driver_index, dtype=np.int64)
         self.sample = sample
         self.rng = rng
@@ -59,6 +64,7 @@ class PolicyController:
         else:
             speed, gap, leader = state.speed, state.gap, state.leader_speed
         features = features_from_arrays(np.nan_to_num(speed), gap, leader)
+        self._features = features
         if self._mean_action is not None:
             return self._mean_action(features)
         # A forward pass over a few dozen rows is far faster on one thread: several threads
@@ -67,6 +73,21 @@ class PolicyController:
         torch.set_num_threads(1)
         try:
             return self.model.act(features, self.driver_index, sample=self.sample, rng=self.rng)
+        finally:
+            torch.set_num_threads(threads)
+
+
+    def lane_changes(self, state: FollowerState) -> np.ndarray | None:
+        """The learned lane-change decisions (+1 left, −1 right, 0 keep) for ``state``, whose
+        accelerations were just asked for (the same observation), drawn with ``lane_rng``
+        (:meth:`StyleBCModel.decide_lane_changes`); None without the head or the neighbours."""
+        if self.lane_rng is None or state.neighbours is None or self._features is None:
+            return None
+        lanes = lane_features_from_arrays(np.column_stack([state.neighbours[c] for c in LANE_INPUT_COLUMNS]))
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            return self.model.decide_lane_changes(self._features, lanes, self.driver_index if self.model.uses_styles else None, rng=self.lane_rng)
         finally:
             torch.set_num_threads(threads)
 
@@ -188,7 +209,8 @@ def drive(
             d_pos = drivers.index(driver_id)
             ids = [drivers[(d_pos + j) % len(drivers)] for j in range(len(tracked))]
             index = model.lookup(ids)
-            controller = PolicyController(model, index, sample=sample, rng=np.random.default_rng([ep_seed, 1]))
+            controller = PolicyController(model, index, sample=sample, rng=np.random.default_rng([ep_seed, 1]),
+                                          lane_rng=np.random.default_rng([ep_seed, 2]))
             rows = run_episode(sim, spec, tracked=tracked, controller=controller)
             collisions += int(rows.groupby("vehicle")["collision"].any().sum())
             frames.append(_label(rows, dict(zip(tracked, ids)), model, k, sc, ep_seed).drop(columns="vehicle"))

@@ -67,8 +67,19 @@ class TrainConfig:
     lane_changes: bool | None = None
     # Class weighting of the head's likelihood: class k's rows weigh f_k^−power (f_k its share of
     # rows), divided out again at inference so that the probabilities stay calibrated; 0: none,
-    # 1: balanced. Chosen on validation (LANE_CLASS_POWER_VALIDATION in learn/train.py).
-    lane_class_power: float = 0.5
+    # 1: balanced. Chosen on validation (benchmarks/lane_head_validation.py): lane_changing, 4
+    # drivers × 4 episodes × 60 s per style, seed 0, each driver's last episode validating, Style
+    # BC with 40 epochs, open-loop expected lane changes per km (aggressive / conservative /
+    # keep_speed; the experts' 1.21 / 0.33 / 0 on those episodes, 1.01 / 0.37 / 0 on all) and the
+    # head's calibrated NLL (mnats per row):
+    #   prior none: power 0   1.26 / 0.12 / 0.01, NLL  9.10; 0.5 1.47 / 0.10 / 0.01, 10.64;
+    #               power 1   1.10 / 0.26 / 0.01, NLL 10.92;
+    #   prior idm:  power 0   0.82 / 0.19 / 0.03, NLL  9.17; 0.5 0.92 / 0.21 / 0.01,  9.57;
+    #               power 1   1.08 / 0.36 / 0.01, NLL 10.82.
+    # Unweighted, the rare conservative changes are learned too rarely (−64 %, −42 %); balanced
+    # weights reproduce both styles' rates best with either prior, at a slightly worse NLL
+    # (which the few validation changes, ~10, make noisy). The rate is what a driver must keep.
+    lane_class_power: float = 1.0
     log_std_min: float = -5.0  # clamp of the policy's log standard deviation, normalised accel units
     log_std_max: float = 2.0
     seed: int = 0  # seeds initialisation, shuffling and the warm-up's probes

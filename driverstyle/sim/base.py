@@ -15,7 +15,7 @@ import numpy as np
 import pandas as pd
 
 from driverstyle.scenario import EpisodeSpec
-from driverstyle.types import GAP_RANGE, LANE_CHANGE_COLUMN
+from driverstyle.types import GAP_RANGE, LANE_CHANGE_COLUMN, SimulationError
 
 _LANE_KEY = 1e7  # m; longer than any road, so (lane, position) sorts as one number
 
@@ -124,6 +124,12 @@ class Simulator(ABC):
     def step(self, accel: np.ndarray | None = None) -> FollowerState:
         """Advance by ``dt``, applying ``accel`` (m/s², one per tracked vehicle) when controlled."""
 
+    def request_lane_changes(self, directions: np.ndarray) -> None:
+        """Ask for discretionary lane changes of the controlled tracked vehicles this step, one
+        value each: +1 left, −1 right, 0 none (a learned lane-change decision). The simulator
+        executes a change only where it is safe; adapters that cannot apply them raise."""
+        raise SimulationError(f"the {self.name} adapter cannot apply learned lane-change decisions")
+
     @abstractmethod
     def close(self) -> None:
         """Release the simulator. Idempotent."""
@@ -155,6 +161,13 @@ def run_episode(
     extra: dict[str, list] = {}  # the lane-change columns, where the adapter reports neighbours
     for _ in range(n_steps):
         accel = None if controller is None else np.asarray(controller(state), dtype=float)
+        # A controller with learned lane changes decides them on the same state, where the
+        # adapter reports the neighbours (the lane_changing scenario).
+        decide = getattr(controller, "lane_changes", None)
+        if decide is not None and state.neighbours is not None:
+            directions = decide(state)
+            if directions is not None:
+                sim.request_lane_changes(np.asarray(directions, dtype=np.int64))
         nxt = sim.step(accel)
         keep = np.flatnonzero(alive)
         columns["vehicle"].extend(np.asarray(tracked)[keep])

@@ -35,6 +35,12 @@ from driverstyle.types import DriverstyleError, IDMParams, SimulationError
 # never into an immediate collision (the MOBIL-driven background).
 LANE_CHANGE_MODE_NONE = 0
 LANE_CHANGE_MODE_TRACI_ONLY = 0b01_00_00_00_00
+# A controlled vehicle with learned lane-change decisions: SUMO's strategic changes (bits 0-1 =
+# 01, to follow its route, where they do not conflict with a request), none for speed gain,
+# cooperation or keeping right (the learned decisions are those), and a requested change only
+# when it respects the gaps the target lane's leader and follower need (bits 8-9 = 11, LC2013's
+# safety check; the speed stays the controller's): a learned decision is never an unsafe one.
+LANE_CHANGE_MODE_LEARNED = 0b11_00_00_00_01
 # Speed mode 0: none of SUMO's checks (safe speed, max accel/decel) override setSpeed, so a
 # controlled vehicle's collisions are its controller's own.
 SPEED_MODE_RAW = 0
@@ -294,6 +300,7 @@ class SumoSim(Simulator):
         self.own_lane_changes = 0
         self.lane_change_log = []
         self._pending: list[tuple[float, int, int, int]] = []
+        self._learned_lane_changes: set[str] = set()  # tracked vehicles switched to LANE_CHANGE_MODE_LEARNED
         self._leader_speeds = spec.leader_speeds
         self._step_index = 0
         if spec.leader_speeds is not None:
@@ -407,6 +414,25 @@ class SumoSim(Simulator):
             for m, ln in zip(movers, lanes):
                 libsumo.vehicle.changeLane(self._ids[keep[m]], int(ln), LANE_CHANGE_HOLD)
                 self.own_lane_changes += 1
+
+    def request_lane_changes(self, directions: np.ndarray) -> None:
+        """Learned lane-change decisions of the controlled tracked vehicles (+1 left, −1 right, 0
+        none), as TraCI requests under :data:`LANE_CHANGE_MODE_LEARNED`: SUMO executes one when
+        the target lane's gaps are safe, within :data:`LANE_CHANGE_HOLD` s, and never otherwise."""
+        import libsumo
+
+        if not self._controlled:
+            raise SimulationError("request_lane_changes() is for controlled episodes (reset(..., controlled=True))")
+        if len(directions) != len(self._tracked):
+            raise SimulationError(f"request_lane_changes() needs one direction per tracked vehicle ({len(self._tracked)})")
+        lanes = self._lane[self._tracked_idx]
+        for vid, d, ok, lane in zip(self._tracked, directions, self._present[self._tracked_idx], lanes):
+            if not ok or not d or not 0 <= lane + d < self.scenario.lanes:
+                continue
+            if vid not in self._learned_lane_changes:
+                libsumo.vehicle.setLaneChangeMode(vid, LANE_CHANGE_MODE_LEARNED)
+                self._learned_lane_changes.add(vid)
+            libsumo.vehicle.changeLaneRelative(vid, int(np.sign(d)), LANE_CHANGE_HOLD)
 
     def _audit_lane_changes(self) -> None:
         """Log each executed change with the braking its new follower needs, read from SUMO
