@@ -132,3 +132,41 @@ def test_the_head_forced_on_a_table_without_neighbour_columns_is_refused(recordi
     err = capsys.readouterr().err.strip()
     assert "left_leader_gap" in err and "right_follower_rel_speed" in err and "\n" not in err
     assert not (tmp_path / "m.pt").exists()
+
+
+class _Requests:
+    """A controller that holds its speed and asks for lane changes on a script: ``plan(t)`` → direction."""
+
+    def __init__(self, plan):
+        self.plan = plan
+
+    def __call__(self, state):
+        return np.zeros(len(state.speed))
+
+    def lane_changes(self, state):
+        return np.full(len(state.speed), self.plan(state.t))
+
+
+def test_sumo_applies_a_requested_lane_change_only_where_it_is_safe():
+    """A learned decision through libsumo: into a lane blocked alongside it is refused; into a
+    free lane it is executed; 0 collisions."""
+    from driverstyle.scenario import EpisodeSpec, VehicleSpec, load_scenario
+    from driverstyle.sim.base import run_episode
+    from driverstyle.sim.sumo import SumoSim
+    from driverstyle.types import POLICY_VTYPE_IDM
+
+    sc = load_scenario("lane_changing")
+    car = dict(speed=25.0, length=5.0, idm=POLICY_VTYPE_IDM)
+    vehicles = (
+        VehicleSpec(vehicle_id="ego", role="ego", lane=1, position=200.0, lane_changes=True, **car),
+        VehicleSpec(vehicle_id="leader", role="leader", lane=1, position=350.0, lane_changes=False, **car),
+        # Alongside on the left, at the ego's speed: the left lane stays blocked.
+        VehicleSpec(vehicle_id="blocker", role="background", lane=2, position=201.0, lane_changes=False, **car),
+    )
+    spec = EpisodeSpec(0, 4.0, sc.step_length, vehicles)
+    with SumoSim(sc) as sim:
+        rows = run_episode(sim, spec, controller=_Requests(lambda t: 1 if t < 2.0 else -1))
+    left_phase, right_phase = rows[rows["t"] < 2.0], rows[rows["t"] >= 2.5]
+    assert (left_phase["lane"] == 1).all() and not (rows["lane"] == 2).any()  # refused: a car alongside
+    assert (right_phase["lane"] == 0).any()  # the free lane: taken
+    assert not rows["collision"].any()
