@@ -113,6 +113,14 @@ def test_bc_and_the_physics_informed_policy_learn_the_head_too(recording, algo, 
     labels = recording["lane_change"].to_numpy()
     # Told apart: the rows where the expert started a change get a higher change probability.
     assert (1 - probs[labels != 0, 0]).mean() > 2 * (1 - probs[labels == 0, 0]).mean()
+    if prior == "idm":
+        # The closed loop copies the population policy into the style policy (idm prior): the
+        # two lane-change heads differ in width, each keeps its own, and the head is not trained there.
+        from driverstyle.learn.finetune import FinetuneConfig, finetune_replay
+
+        tuned = finetune_replay(model, recording, config=FinetuneConfig(steps=2, seed=0), progress=False)
+        assert tuned.has_lane_head
+        np.testing.assert_allclose(tuned.lane_change_probs(features, lanes), model.lane_change_probs(features, lanes), atol=1e-6)
 
 
 def test_a_table_without_lane_changes_gets_no_head(recording):
