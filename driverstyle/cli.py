@@ -354,7 +354,8 @@ def _cmd_identify(args) -> int:
     from driverstyle.learn.model import load
     from driverstyle.table import read_table
 
-    rows = identify(load(args.model), read_table(args.table), method=args.method)
+    demos = read_table(args.demos) if args.demos else None
+    rows = identify(load(args.model), read_table(args.table), method=args.method, demos=demos)
     if args.json:
         print(json.dumps(rows, indent=2))
     else:
@@ -600,6 +601,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("table", help="trajectory table (.parquet or .csv)")
     p.add_argument("--method", choices=("nll", "replay"), default="nll",
                    help="nll: Eq. 6's likelihood of the recorded accel; replay: spacing RMSE of a leader replay under each driver")
+    p.add_argument("--demos", default=None, metavar="TABLE",
+                   help="the known drivers' demonstrations (e.g. the training table): where both tables have the lane-change "
+                        "columns, each episode's lane-change rate and accepted gaps are weighed under each driver's (nll only)")
     p.add_argument("--json", action="store_true", help="print a JSON list, one object per episode")
     p.set_defaults(func=_cmd_identify)
 

@@ -99,34 +99,45 @@ def lane_change_direction(lane_now: np.ndarray, lane_next: np.ndarray, *, left_s
     return (np.sign(delta) * left_step).astype(np.int64)
 
 
-def lane_change_stats(table, by: str = "style") -> list[dict]:
-    """Lane-change behaviour per group of a table with the lane-change columns: one dict per
-    group (sorted by name) with ``group``, ``episodes``, ``km`` (distance driven, Σ speed·dt),
-    ``lane_changes``, ``left``, ``right``, ``per_km`` (lane changes per km), ``lead_gap`` and
-    ``lag_gap`` (median accepted gap, m, to the new leader and the new follower in the target
-    lane on the rows a change starts, over the changes that had one within 200 m;
-    NaN when none had), ``right_lane_share`` (share of rows in lane 0, the rightmost in the
-    table's numbering) and ``collisions`` (rows flagged). ``by``: ``style``, ``driver_id`` or any column.
-    """
+def lane_change_rows(table):
+    """Per row of ``table`` (with the lane-change columns; same index): ``episode``, ``metres``
+    (m driven over the row's step, speed·dt, dt the episode's median step), ``decision`` (the
+    ``lane_change`` value), ``lead`` and ``lag`` (m, the accepted gaps to the new leader and the
+    new follower in the target lane on the rows a change starts, NaN on other rows and where the
+    target lane had no such neighbour within 200 m), ``right`` (in lane 0, the rightmost) and
+    ``collision``. What :func:`lane_change_stats` and ``identify`` weigh."""
     import pandas as pd
 
     from driverstyle.table import require_lane_change_columns
     from driverstyle.types import LANE_CHANGE_COLUMN
 
     require_lane_change_columns(table)
-    if by not in table.columns:
-        raise KeyError(f"no column {by!r} to group by")
     dt = table.groupby("episode_id", sort=False)["t"].transform(lambda t: float(np.median(np.diff(t))) if len(t) > 1 else 0.0)
     decision = table[LANE_CHANGE_COLUMN].to_numpy()
     lead = np.where(decision > 0, table[neighbour_gap_column("left", "leader")], table[neighbour_gap_column("right", "leader")])
     lag = np.where(decision > 0, table[neighbour_gap_column("left", "follower")], table[neighbour_gap_column("right", "follower")])
-    frame = pd.DataFrame({
-        "group": table[by].astype(str).to_numpy(), "episode": table["episode_id"].to_numpy(),
+    return pd.DataFrame({
+        "episode": table["episode_id"].to_numpy(),
         "metres": (table["speed"] * dt).to_numpy(), "decision": decision,
         "lead": np.where(decision != 0, lead, np.nan), "lag": np.where(decision != 0, lag, np.nan),
         "right": (table["lane"] == 0).to_numpy(),
         "collision": table["collision"].to_numpy(dtype=bool) if "collision" in table else np.zeros(len(table), dtype=bool),
-    })
+    }, index=table.index)
+
+
+def lane_change_stats(table, by: str = "style") -> list[dict]:
+    """Lane-change behaviour per group of a table with the lane-change columns: one dict per
+    group (sorted by name) with ``group``, ``episodes``, ``km`` (distance driven, Σ speed·dt),
+    ``lane_changes``, ``left``, ``right``, ``per_km`` (lane changes per km), ``lead_gap`` and
+    ``lag_gap`` (median accepted gap, m, to the new leader and the new follower in the target
+    lane on the rows a change starts, over the changes that had one within 200 m;
+    NaN when none had), ``lead_gap_mean`` and ``lag_gap_mean`` (the same gaps' mean, m),
+    ``right_lane_share`` (share of rows in lane 0, the rightmost in the table's numbering) and ``collisions`` (rows flagged). ``by``: ``style``, ``driver_id`` or any column.
+    """
+    frame = lane_change_rows(table)
+    if by not in table.columns:
+        raise KeyError(f"no column {by!r} to group by")
+    frame["group"] = table[by].astype(str).to_numpy()
     out = []
     for name, g in frame.groupby("group", sort=True):
         km = float(g["metres"].sum()) / 1000.0
@@ -137,6 +148,8 @@ def lane_change_stats(table, by: str = "style") -> list[dict]:
             "per_km": changes / km if km > 0 else float("nan"),
             "lead_gap": float(np.nanmedian(g["lead"])) if g["lead"].notna().any() else float("nan"),
             "lag_gap": float(np.nanmedian(g["lag"])) if g["lag"].notna().any() else float("nan"),
+            "lead_gap_mean": float(np.nanmean(g["lead"])) if g["lead"].notna().any() else float("nan"),
+            "lag_gap_mean": float(np.nanmean(g["lag"])) if g["lag"].notna().any() else float("nan"),
             "right_lane_share": float(g["right"].mean()), "collisions": int(g["collision"].sum()),
         })
     return out

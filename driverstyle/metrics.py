@@ -6,9 +6,26 @@ import numpy as np
 import pandas as pd
 
 from driverstyle.table import validate_table
-from driverstyle.types import TableError
+from driverstyle.types import LANE_CHANGE_COLUMNS, TableError
 
 STAT_KEYS = ("avg_speed", "mean_gap", "total_distance")
+#: The lane-change keys of :func:`group_stats` (tables with the lane-change columns only), and
+#: the key of :func:`driverstyle.lanes.lane_change_stats` each comes from.
+LANE_CHANGE_KEYS: dict[str, str] = {
+    "lane_changes": "lane_changes",  # changes started in the group
+    "lane_changes_per_km": "per_km",  # changes per km driven (Σ speed·dt)
+    "lead_gap_median": "lead_gap",  # m, accepted gap to the new leader in the target lane
+    "lead_gap_mean": "lead_gap_mean",
+    "lag_gap_median": "lag_gap",  # m, accepted gap to the new follower in the target lane
+    "lag_gap_mean": "lag_gap_mean",
+    "right_lane_share": "right_lane_share",  # share of rows in lane 0 (the rightmost)
+}
+
+
+def has_lane_changes(table: pd.DataFrame) -> bool:
+    """Whether ``table`` carries every lane-change column (the decision, the lane-exists flags and
+    the neighbours): the tables whose stats include lane-change behaviour."""
+    return all(c in table.columns for c in LANE_CHANGE_COLUMNS)
 
 
 def episode_stats(table: pd.DataFrame) -> pd.DataFrame:
@@ -57,13 +74,25 @@ def group_stats(table: pd.DataFrame, by: str = "style") -> list[dict]:
 
     Each figure is the mean over the group's episodes of the per-episode figure; ``*_std`` keys
     (the standard deviation over episodes) are added for readers who want the spread.
+
+    A table with the lane-change columns (:func:`has_lane_changes`) adds the group's lane-change
+    behaviour, :data:`LANE_CHANGE_KEYS` (pooled over its rows, :func:`driverstyle.lanes.lane_change_stats`):
+    changes and changes per km, the median and mean accepted lead and lag gaps (m, ``None`` when
+    the group made no change with such a neighbour) and the share of time in the rightmost lane.
+    Other tables get the keys of today only.
     """
     if by not in ("style", "driver"):
         raise TableError(f"cannot group by {by!r}; valid: style, driver")
     column = "driver_id" if by == "driver" else "style"
-    eps = _episode_stats(validate_table(table, "the table given to group_stats()"))
+    table = validate_table(table, "the table given to group_stats()")
+    eps = _episode_stats(table)
     if column == "style" and eps["style"].isna().all():
         raise TableError("the table has no 'style' column; use --by driver")
+    lane_changes = {}
+    if has_lane_changes(table):
+        from driverstyle.lanes import lane_change_stats  # lanes builds on the simulator interface
+
+        lane_changes = {r["group"]: r for r in lane_change_stats(table, by=column)}
     rows = []
     for group, g in eps.groupby(column, sort=True):
         row = {"group": str(group), "episodes": int(len(g))}
@@ -74,6 +103,11 @@ def group_stats(table: pd.DataFrame, by: str = "style") -> list[dict]:
         for key in STAT_KEYS:
             values = g[key].dropna()
             row[f"{key}_std"] = float(values.std(ddof=0)) if len(values) else None
+        if lane_changes:
+            own = lane_changes[str(group)]
+            for key, source in LANE_CHANGE_KEYS.items():
+                value = own[source]
+                row[key] = None if isinstance(value, float) and not np.isfinite(value) else value
         rows.append(row)
     return rows
 
@@ -93,4 +127,23 @@ def format_stats(rows: list[dict], by: str) -> str:
             f"{row['group']:<16} {row['episodes']:>8} {cell(row, 'avg_speed', 16)} "
             f"{cell(row, 'mean_gap', 16)} {cell(row, 'total_distance', 18)} {row['collisions']:>10}"
         )
+    if rows and "lane_changes_per_km" in rows[0]:
+        lines += ["", format_lane_change_stats(rows, by)]
+    return "\n".join(lines)
+
+
+def format_lane_change_stats(rows: list[dict], by: str) -> str:
+    """The lane-change block of :func:`format_stats` (rows with :data:`LANE_CHANGE_KEYS`)."""
+    header = (f"{by:<16} {'changes':>8} {'per km':>8} {'lead gap med/mean m':>20} {'lag gap med/mean m':>20} "
+              f"{'right lane':>10}")
+    lines = ["lane changes", header, "-" * len(header)]
+
+    def gaps(row, key, width):
+        med, mean = row[f"{key}_median"], row[f"{key}_mean"]
+        text = "—" if med is None else f"{med:.1f} / {mean:.1f}"
+        return f"{text:>{width}}"
+
+    for row in rows:
+        lines.append(f"{row['group']:<16} {row['lane_changes']:>8} {row['lane_changes_per_km']:>8.2f} "
+                     f"{gaps(row, 'lead_gap', 20)} {gaps(row, 'lag_gap', 20)} {row['right_lane_share']:>10.0%}")
     return "\n".join(lines)

@@ -1,0 +1,73 @@
+"""Lane-change behaviour in stats and identify (issue 20 §5), LC2013 in calibrate (§4)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from driverstyle.cli import main
+from driverstyle.generate import generate
+from driverstyle.metrics import LANE_CHANGE_KEYS, format_stats, group_stats
+
+
+@pytest.fixture(scope="module")
+def lane_table():
+    """A small ``lane_changing`` table: 2 drivers × 2 episodes × 40 s per built-in style."""
+    return generate(scenario="lane_changing", drivers_per_style=2, episodes=2, duration=40.0, seed=0, progress=False).table
+
+
+def test_stats_gives_lane_change_behaviour_per_style_in_the_styles_order(lane_table, tmp_path, capsys):
+    rows = {r["group"]: r for r in group_stats(lane_table, by="style")}
+    assert set(LANE_CHANGE_KEYS) <= set(rows["aggressive"])
+    assert rows["aggressive"]["lane_changes_per_km"] > rows["conservative"]["lane_changes_per_km"] > 0
+    assert rows["keep_speed"]["lane_changes"] == 0 and rows["keep_speed"]["lead_gap_median"] is None
+    for style in ("aggressive", "conservative"):
+        r = rows[style]
+        assert r["lead_gap_median"] is not None and 0 < r["lead_gap_median"] <= 200
+        assert r["lag_gap_mean"] is not None and 0 < r["right_lane_share"] < 1
+    # The conservative style keeps right more than the aggressive one (its right bias is larger).
+    assert rows["conservative"]["right_lane_share"] > rows["aggressive"]["right_lane_share"]
+    # Per driver: the drivers' changes add up to their style's.
+    drivers = group_stats(lane_table, by="driver")
+    assert sum(r["lane_changes"] for r in drivers if r["group"].startswith("aggressive")) == rows["aggressive"]["lane_changes"]
+    assert "lane changes" in format_stats(list(rows.values()), "style")
+    path = tmp_path / "lc.parquet"
+    lane_table.to_parquet(path)
+    assert main(["stats", str(path), "--json"]) == 0
+    printed = {r["group"]: r for r in json.loads(capsys.readouterr().out)}
+    assert printed["aggressive"]["lane_changes"] == rows["aggressive"]["lane_changes"]
+
+
+def test_stats_of_a_table_without_lane_change_columns_has_the_keys_of_before():
+    table = generate(styles=["aggressive"], drivers_per_style=1, episodes=1, duration=2.0, progress=False).table
+    rows = group_stats(table, by="driver")
+    assert not set(LANE_CHANGE_KEYS) & set(rows[0])
+    assert "lane changes" not in format_stats(rows, "driver")
+
+
+def test_lane_change_likelihood_prefers_a_driver_of_the_episodes_style(lane_table):
+    from driverstyle.identify import lane_change_nll
+
+    drivers = sorted(lane_table["driver_id"].unique())
+    nll = lane_change_nll(lane_table, lane_table, drivers)
+    assert nll.shape == (lane_table["episode_id"].nunique(), len(drivers)) and np.isfinite(nll.to_numpy()).all()
+    changes = lane_table.groupby("episode_id")["lane_change"].apply(lambda d: int((d != 0).sum()))
+    styles = np.array([d.rsplit("_", 1)[0] for d in drivers])
+    episodes = nll.index.get_level_values("episode_id")
+    own_style = np.array([e.split("/")[0].rsplit("_", 1)[0] for e in episodes])
+    k = changes.reindex(episodes).to_numpy()
+    values = nll.to_numpy()
+    same = styles[None, :] == own_style[:, None]
+    own = np.nanmean(np.where(same, values, np.nan), axis=1)
+    other = np.nanmean(np.where(~same, values, np.nan), axis=1)
+    # Over the table, episodes are more likely under drivers of their own style than of the others.
+    assert own.sum() < other.sum()
+    # An episode without changes is most likely under keep_speed (its rate is ~0) ...
+    quiet = k == 0
+    assert quiet.any() and (values[quiet][:, styles == "keep_speed"].max(axis=1) < values[quiet][:, styles != "keep_speed"].min(axis=1)).all()
+    # ... and the episode with the most changes least likely under it.
+    busiest = int(np.argmax(k))
+    assert k[busiest] >= 2 and values[busiest, styles == "keep_speed"].min() > values[busiest, styles == "aggressive"].max()
