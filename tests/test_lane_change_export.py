@@ -71,3 +71,16 @@ def test_lane_change_likelihood_prefers_a_driver_of_the_episodes_style(lane_tabl
     # ... and the episode with the most changes least likely under it.
     busiest = int(np.argmax(k))
     assert k[busiest] >= 2 and values[busiest, styles == "keep_speed"].min() > values[busiest, styles == "aggressive"].max()
+
+
+def test_report_data_section_has_a_lane_change_block_only_for_tables_with_the_columns(lane_table):
+    from driverstyle.report.data import LANE_CHANGE_STAT_KEYS, _data_section
+
+    blocks = {b.get("title"): b for b in _data_section(lane_table, None)["blocks"]}
+    per_style = blocks["Lane changes per style"]
+    rows = {r[0]: r for r in per_style["rows"]}
+    stats = {r["group"]: r for r in group_stats(lane_table, by="style")}
+    assert rows["aggressive"][1:] == [stats["aggressive"][k] for k in LANE_CHANGE_STAT_KEYS]
+    assert len(blocks["Lane changes per driver"]["rows"]) == lane_table["driver_id"].nunique()
+    plain = generate(styles=["aggressive"], drivers_per_style=1, episodes=1, duration=2.0, progress=False).table
+    assert not any("Lane changes" in str(b.get("title")) for b in _data_section(plain, None)["blocks"])

@@ -25,6 +25,11 @@ from driverstyle.types import DriverstyleError
 
 STAT_COLUMNS = ("episodes", "avg_speed", "mean_gap", "total_distance", "collisions")
 STAT_HEADERS = ("episodes", "avg speed (m/s)", "mean gap (m)", "total distance (m)", "collisions")
+#: The lane-change block (tables with the lane-change columns): keys of metrics.group_stats.
+LANE_CHANGE_STAT_KEYS = ("lane_changes", "lane_changes_per_km", "lead_gap_median", "lead_gap_mean", "lag_gap_median",
+                         "lag_gap_mean", "right_lane_share")
+LANE_CHANGE_HEADERS = ("lane changes", "per km", "lead gap, median (m)", "lead gap, mean (m)", "lag gap, median (m)",
+                       "lag gap, mean (m)", "share in the right lane")
 IDM_KEYS = ("accel", "decel", "tau", "min_gap", "desired_speed", "delta")
 IDM_HEADERS = ("a (m/s²)", "b (m/s²)", "T (s)", "s0 (m)", "v0 (m/s)", "δ")
 REPLAY_DRIVERS = 3  # drivers whose observed and simulated spacing are plotted
@@ -190,9 +195,15 @@ def _data_section(table: pd.DataFrame, warning: str | None) -> dict:
     ]
     blocks = [_warning(warning)] if warning else []
     blocks.append(_table("Demonstrations", ["quantity", "value"], facts))
+    by_style = group_stats(table, by="style") if has_style else []
+    by_driver = group_stats(table, by="driver")
     if has_style:
-        blocks.append(_table("Per style (Table 2)", ["style", *STAT_HEADERS], _stat_rows(group_stats(table, by="style"))))
-    blocks.append(_table("Per driver", ["driver", *STAT_HEADERS], _stat_rows(group_stats(table, by="driver"))))
+        blocks.append(_table("Per style (Table 2)", ["style", *STAT_HEADERS], _stat_rows(by_style)))
+    blocks.append(_table("Per driver", ["driver", *STAT_HEADERS], _stat_rows(by_driver)))
+    if "lane_changes_per_km" in by_driver[0]:  # the table has the lane-change columns (metrics.group_stats)
+        for title, what, rows in (("Lane changes per style", "style", by_style), ("Lane changes per driver", "driver", by_driver)):
+            if rows:
+                blocks.append(_table(title, [what, *LANE_CHANGE_HEADERS], [[r["group"], *(r[k] for k in LANE_CHANGE_STAT_KEYS)] for r in rows]))
     return {"id": "data", "title": "Data", "blocks": blocks}
 
 
