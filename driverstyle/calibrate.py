@@ -9,6 +9,12 @@ ones reported. Drivers are fitted and checked in parallel processes, or on Ray
 
 Bounds (SI units) are wide enough for highway and congested-arterial drivers alike, see
 :data:`BOUNDS`; δ stays 4 unless asked (it trades off against a and v0 and is poorly identified).
+
+A table with the lane-change columns also gets each driver's LC2013 parameters (``lcSpeedGain,
+lcCooperative, lcAssertive, lcKeepRight``), fitted in the same per-driver task after the IDM fit
+by running SUMO on a probe road like the ``lane_changing`` scenario
+(:mod:`driverstyle.lane_calibrate`), and written into the vTypes (``laneChangeModel="LC2013"``)
+and ``profiles.json``; other tables give the profiles they always did, byte for byte.
 """
 
 from __future__ import annotations
@@ -65,6 +71,8 @@ class Profile:
     segments: int
     replay_steps: int = 0  # simulated steps the optimiser spent: candidates evaluated × steps replayed
     reference_speed: float | None = None  # m/s, V_ref: the limit of the road the driver was recorded on (None: unknown)
+    lane_change: dict | None = None  # LC2013 parameters (lcSpeedGain, lcCooperative, lcAssertive, lcKeepRight); None: not fitted
+    lane_change_fit: dict | None = None  # the fit's recorded and simulated figures (driverstyle.lane_calibrate)
 
     @property
     def idm(self) -> IDMParams:
@@ -212,6 +220,8 @@ class _Shared:
     popsize: int
     fits: dict[str, tuple]  # driver → (params, fit_rmse, replay_steps) already made (stored, or pooled)
     references: dict[str, float | None]  # driver → V_ref (m/s), the grid its v0 is snapped to; None: not snapped
+    lane_targets: dict | None = None  # driver → LaneChangeTargets, for tables with lane changes; None: no LC2013 fit
+    probe_road: object = None  # the ProbeRoad the LC2013 fit runs on (with lane_targets)
 
 
 def _check(driver: str, segments: list[Segment], params: IDMParams) -> tuple[float, float]:
@@ -233,10 +243,33 @@ def _calibrate_driver(shared: _Shared, driver: str) -> dict:
     fit = {"params": [float(v) for v in best], "fit_rmse": float(fit_rmse), "replay_steps": int(steps)}
     for attempt in range(RETRIES + 1):
         try:
-            return {"fit": fit, "check": _check(driver, segments, IDMParams(*fit["params"])), "error": None}
+            check = _check(driver, segments, IDMParams(*fit["params"]))
+            break
         except Exception as exc:  # noqa: BLE001 - the driver's failure, named; the others go on
             error = f"its SUMO check failed: {one_line(exc)}"
-    return {"fit": fit, "check": None, "error": error}
+    else:
+        return {"fit": fit, "check": None, "error": error}
+    if shared.lane_targets is None:
+        return {"fit": fit, "check": check, "error": None}
+    for attempt in range(RETRIES + 1):
+        try:
+            return {"fit": fit, "check": check, "lane_change": _fit_lane_change(shared, driver, IDMParams(*fit["params"])), "error": None}
+        except Exception as exc:  # noqa: BLE001 - as above
+            error = f"its LC2013 fit failed: {one_line(exc)}"
+    return {"fit": fit, "check": check, "error": error}
+
+
+def _fit_lane_change(shared: _Shared, driver: str, idm: IDMParams) -> dict:
+    """The driver's LC2013 fit (:func:`driverstyle.lane_calibrate.fit_lane_changes`), its probes
+    driving its calibrated IDM with its own v0 (m/s) on the probe road."""
+    from driverstyle.lane_calibrate import fit_lane_changes
+    from driverstyle.sim.lc2013 import lc2013_attributes
+
+    def vtype_for(params: dict, type_id: str) -> str:
+        return f"<vType id={quoteattr(type_id)} {idm_vtype_attributes(idm)} {lc2013_attributes(params)}/>"
+
+    seed = shared.seed + int(hashlib.sha256(driver.encode()).hexdigest()[:6], 16)  # each driver its own traffic
+    return fit_lane_changes(shared.lane_targets[driver], vtype_for, road=shared.probe_road, seed=seed)
 
 
 def _fit_pooled(shared: _Shared, key: str) -> dict:
@@ -289,9 +322,14 @@ def calibrate(
     drivers = sorted(by_driver)
     workers = max(1, min(workers or multiprocessing.cpu_count(), len(drivers)))
     settings = {"version": STORE_VERSION, "pooled": pooled, "fit_delta": fit_delta, "seed": seed, "maxiter": maxiter, "popsize": popsize}
+    lane_targets, probe_road = _lane_change_setup(table)
+    if lane_targets is not None:
+        from driverstyle.lane_calibrate import FIT_VERSION
+
+        settings["lane_change_fit"] = FIT_VERSION  # only then: stored fits of other tables stay valid
     kept = _Store(Path(store) if store is not None else None, settings)
     shared = _Shared(segments=by_driver, fit_delta=fit_delta, seed=seed, maxiter=maxiter, popsize=popsize, fits={},
-                     references={d: rules[d].reference_speed for d in drivers})
+                     references={d: rules[d].reference_speed for d in drivers}, lane_targets=lane_targets, probe_road=probe_road)
 
     if pooled:
         digest_all = _digest(segments)
@@ -308,12 +346,14 @@ def calibrate(
         digests = {d: _digest(by_driver[d]) for d in drivers}
     # A driver's V_ref decides the grid its v0 is snapped to before the check: part of what is kept.
     digests = {d: f"{digests[d]}|{rules[d].reference_speed!r}" for d in drivers}
+    if lane_targets is not None:  # the recorded lane changes are what the LC2013 fit is made on
+        digests = {d: f"{digests[d]}|{lane_targets[d]!r}" for d in drivers}
 
     done: dict[str, dict] = {}
     todo = []
     for d in drivers:
         entry = kept.get(d, digests[d])
-        if entry is not None and entry.get("check") is not None:
+        if entry is not None and entry.get("check") is not None and (lane_targets is None or entry.get("lane_change") is not None):
             done[d] = entry
             continue
         if pooled:
@@ -323,7 +363,8 @@ def calibrate(
         todo.append(d)
 
     def store_result(d: str, result: dict) -> None:
-        kept.put(d, digests[d], fit=result["fit"], check=result["check"])
+        extra = {"lane_change": result["lane_change"]} if result.get("lane_change") is not None else {}
+        kept.put(d, digests[d], fit=result["fit"], check=result["check"], **extra)
 
     # Longest drivers first: the last task to finish is a short one (results do not depend on the order).
     todo.sort(key=lambda d: -sum(len(s.gap) for s in by_driver[d]))
@@ -341,6 +382,7 @@ def calibrate(
         if d not in done:
             continue
         fit, (rmse, nrmse) = done[d]["fit"], done[d]["check"]
+        lc = done[d].get("lane_change") if lane_targets is not None else None
         p = IDMParams(*fit["params"])
         profiles.append(Profile(
             driver_id=d, style=str(styles[d]) if d in styles.index else None,
@@ -348,10 +390,26 @@ def calibrate(
             spacing_rmse=rmse, spacing_nrmse=nrmse, fit_rmse=fit["fit_rmse"],
             segments=len(segments) if pooled else len(by_driver[d]), replay_steps=fit["replay_steps"],
             reference_speed=rules[d].reference_speed,
+            lane_change=dict(lc["params"]) if lc else None,
+            lane_change_fit={k: v for k, v in lc.items() if k != "params"} if lc else None,
         ))
     if errors:
         raise DriversFailedError("calibrate", errors, profiles)
     return profiles
+
+
+def _lane_change_setup(table: pd.DataFrame) -> tuple[dict | None, object]:
+    """The LC2013 fit's targets per driver and probe road, for a table with the lane-change
+    columns and at least one change recorded; (None, None) otherwise (profiles as without)."""
+    from driverstyle.metrics import has_lane_changes
+
+    if not has_lane_changes(table) or not (table["lane_change"] != 0).any():
+        return None, None
+    from driverstyle.lane_calibrate import driver_targets
+    from driverstyle.scenario import load_scenario
+    from driverstyle.sim.lc2013 import ProbeRoad
+
+    return driver_targets(table), ProbeRoad.from_scenario(load_scenario("lane_changing"))
 
 
 def _on_speed_factor_grid(p: IDMParams, reference_speed: float | None) -> IDMParams:
@@ -382,7 +440,12 @@ def vtype_xml(profile: Profile, *, desired_speed: str = DEFAULT_MODE, reference_
     rule = profile.desired_speed_rule(desired_speed, reference_speed)
     factor = rule.speed_factor(profile.desired_speed) if rule.relative else None
     type_id = type_id if type_id is not None else "driver_" + _sumo_id(profile.driver_id)
-    return f"<vType id={quoteattr(type_id)} {idm_vtype_attributes(profile.idm, speed_factor=factor)}/>"
+    lane_change = ""
+    if profile.lane_change is not None:  # the driver's fitted LC2013 (tables with lane changes)
+        from driverstyle.sim.lc2013 import lc2013_attributes
+
+        lane_change = " " + lc2013_attributes(profile.lane_change)
+    return f"<vType id={quoteattr(type_id)} {idm_vtype_attributes(profile.idm, speed_factor=factor)}{lane_change}/>"
 
 
 def profiles_xml(profiles: list[Profile], *, desired_speed: str = DEFAULT_MODE, reference_speed: float | None = None) -> str:
@@ -392,6 +455,8 @@ def profiles_xml(profiles: list[Profile], *, desired_speed: str = DEFAULT_MODE, 
            else "absolute (v0 on any lane, whatever its limit)")
     lines = ['<?xml version="1.0" encoding="UTF-8"?>\n',
              f"<!-- driverstyle calibrate: IDM per driver, fitted by leader replay (SI units); desired speed {how} -->\n",
+             *(["<!-- lane changes: SUMO's LC2013 per driver, fitted to its recorded lane-change rate, accepted gaps and "
+                "right-lane share on a probe road like the lane_changing scenario -->\n"] if any(p.lane_change for p in profiles) else []),
              "<additional>\n"]
     for p in profiles:
         lines.append(f"    {vtype_xml(p, desired_speed=desired_speed, reference_speed=reference_speed)}\n")
@@ -416,7 +481,9 @@ def write_profiles(profiles: list[Profile], out: str | Path, *, desired_speed: s
         given = desired_speed_rule("relative", given=reference_speed).reference_speed
         profiles = [replace(p, reference_speed=given) for p in profiles]
     xml = profiles_xml(profiles, desired_speed=desired_speed)
-    rows = [{k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in asdict(p).items()} for p in profiles]
+    # The lane-change keys only where fitted: profiles of tables without lane changes are as before.
+    rows = [{k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in asdict(p).items()
+             if not (k in ("lane_change", "lane_change_fit") and v is None)} for p in profiles]
     json_path = out.with_suffix(".json")
     atomic_write(out, lambda tmp: tmp.write_text(xml))
     atomic_write(json_path, lambda tmp: tmp.write_text(json.dumps(rows, indent=2)))
