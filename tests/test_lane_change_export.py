@@ -84,3 +84,64 @@ def test_report_data_section_has_a_lane_change_block_only_for_tables_with_the_co
     assert len(blocks["Lane changes per driver"]["rows"]) == lane_table["driver_id"].nunique()
     plain = generate(styles=["aggressive"], drivers_per_style=1, episodes=1, duration=2.0, progress=False).table
     assert not any("Lane changes" in str(b.get("title")) for b in _data_section(plain, None)["blocks"])
+
+
+def test_probe_road_counts_an_eager_vtypes_changes_and_none_of_a_vtype_without_discretionary_ones(tmp_path):
+    from driverstyle.scenario import load_scenario
+    from driverstyle.sim.lc2013 import NO_LANE_CHANGES, ProbeRoad, lc2013_attributes, run_probe_road
+    from driverstyle.sim.sumo import idm_vtype_attributes
+    from driverstyle.types import IDMParams
+
+    road = ProbeRoad.from_scenario(load_scenario("lane_changing"), inflow_duration=300.0)
+    idm = IDMParams(accel=2.5, decel=3.0, tau=0.6, min_gap=2.0, desired_speed=32.0)
+    eager = {"lcSpeedGain": 10.0, "lcCooperative": 1.0, "lcAssertive": 1.0, "lcKeepRight": 1.0}
+    xml = ("<additional>\n" + "".join(f'<vType id="{name}" {idm_vtype_attributes(idm)} {lc2013_attributes(lc)}/>\n'
+                                      for name, lc in (("eager", eager), ("never", NO_LANE_CHANGES))) + "</additional>\n")
+    figures = run_probe_road(road, xml, ["eager", "never"], seed=3)
+    assert figures["eager"].probes > 5 and figures["never"].probes > 5
+    assert figures["eager"].km == pytest.approx(figures["eager"].probes * road.measured_length / 1000.0)
+    assert figures["eager"].per_km > 0.5 and figures["never"].lane_changes == 0
+    assert all(0 <= g <= 200 for g in figures["eager"].lead_gaps + figures["eager"].lag_gaps)
+    assert 0 <= figures["eager"].right_lane_share <= 1
+    # The same seed gives the same traffic, and so the same figures.
+    assert run_probe_road(road, xml, ["eager", "never"], seed=3) == figures
+
+
+def test_bad_lc2013_parameters_are_one_line():
+    from driverstyle.sim.lc2013 import lc2013_attributes
+    from driverstyle.types import DriverstyleError
+
+    with pytest.raises(DriverstyleError, match=r"lcCooperative=1.5 is outside \[0, 1\]"):
+        lc2013_attributes({"lcSpeedGain": 1.0, "lcCooperative": 1.5, "lcAssertive": 1.0, "lcKeepRight": 1.0})
+    with pytest.raises(DriverstyleError, match="missing 'lcKeepRight'"):
+        lc2013_attributes({"lcSpeedGain": 1.0, "lcCooperative": 0.5, "lcAssertive": 1.0})
+
+
+def test_calibrate_writes_each_drivers_lc2013_into_the_vtypes_and_resumes(tmp_path, monkeypatch):
+    import xml.etree.ElementTree as ET
+
+    import driverstyle.lane_calibrate as lane_calibrate
+    from driverstyle.calibrate import calibrate, read_profiles, store_path, write_profiles
+
+    # Short probe-road runs: this test checks the plumbing, the benchmark the figures.
+    monkeypatch.setattr(lane_calibrate, "INFLOW_SECONDS", 300.0)
+    table = generate(scenario="lane_changing", styles=["aggressive", "keep_speed"], drivers_per_style=1, episodes=2,
+                     duration=40.0, seed=0, progress=False).table
+    assert (table.loc[table["style"] == "aggressive", "lane_change"] != 0).any()
+    out = tmp_path / "profiles.xml"
+    kwargs = dict(workers=1, maxiter=3, popsize=4, progress=False, store=store_path(out))
+    profiles = {p.driver_id: p for p in calibrate(table, **kwargs)}
+    aggressive, keep = profiles["aggressive_00"], profiles["keep_speed_00"]
+    assert aggressive.lane_change["lcSpeedGain"] > 0 and aggressive.lane_change_fit["sumo_runs"] == 3
+    assert aggressive.lane_change_fit["simulated"]["km"] > 0
+    assert keep.lane_change == {"lcSpeedGain": 0.0, "lcCooperative": 0.0, "lcAssertive": 1.0, "lcKeepRight": 0.0}
+    write_profiles(list(profiles.values()), out)
+    vtypes = {v.get("id"): v for v in ET.parse(out).getroot().iter("vType")}
+    assert vtypes["driver_aggressive_00"].get("laneChangeModel") == "LC2013"
+    assert float(vtypes["driver_aggressive_00"].get("lcSpeedGain")) == pytest.approx(aggressive.lane_change["lcSpeedGain"])
+    assert vtypes["driver_keep_speed_00"].get("lcSpeedGain") == "0"
+    again = {p.driver_id: p for p in read_profiles(out.with_suffix(".json"))}
+    assert again["aggressive_00"].lane_change == aggressive.lane_change
+    # Resume: the stored fits (IDM and LC2013) come back without any SUMO run.
+    monkeypatch.setattr(lane_calibrate, "run_probe_road", None)  # a call would fail
+    assert {p.driver_id: p for p in calibrate(table, **kwargs)} == profiles
