@@ -6,9 +6,12 @@
    lcAssertive, lcKeepRight) per driver fitted to its recorded lane-change rate, accepted gaps
    and right-lane share by SUMO runs on the probe road (:mod:`driverstyle.lane_calibrate`).
 3. Runs the ``sumo`` binary itself on the probe road (the lane_changing highway, traffic like the
-   scenario's), on fresh traffic (``--check-seed``, not one the fit saw), with every driver's vType
-   loaded from ``profiles.xml`` as it is written (``-a profiles.xml``), no driverstyle at run time.
-   The same number of probes of each driver.
+   scenario's), on fresh traffic (``--check-seed``, not one the fit saw), with the drivers' vTypes
+   loaded from ``profiles.xml`` as it is written (``-a profiles.xml``), no driverstyle at run time:
+   one run per style, its drivers' probes taken in turn (10 % of the traffic), so that each drives
+   in the scenario's background traffic as the recorded egos did (the check); and one run with
+   every style's probes on the same road (reported, not checked: slow keep_speed probes that
+   never change lanes are obstacles the recorded egos never met).
 
 Prints per style the recorded and the bare-sumo lane changes per km (and per driver), the
 median accepted lead and lag gaps and the right-lane share, and checks: each style's bare-sumo
@@ -16,7 +19,7 @@ rate within ±25 % of its recorded rate (a style recorded without changes: none 
 the order aggressive > conservative > keep_speed; exits 1 when one fails.
 
     python benchmarks/lane_change_export.py [--drivers-per-style 4] [--episodes 4] [--duration 60]
-        [--seed 0] [--check-seed 1000] [--check-seconds 3600] [--workers 2] [--table T.parquet] [--out DIR]
+        [--seed 0] [--check-seed 1000] [--check-seconds 7200] [--workers 2] [--table T.parquet] [--out DIR]
 """
 
 from __future__ import annotations
@@ -28,6 +31,8 @@ import tempfile
 import time
 from dataclasses import replace
 from pathlib import Path
+
+import numpy as np
 
 import xml.etree.ElementTree as ET
 
@@ -45,9 +50,9 @@ TOLERANCE = 0.25
 def _pooled(figures: list) -> dict:
     km = sum(f.km for f in figures)
     changes = sum(f.lane_changes for f in figures)
-    lead = sorted(g for f in figures for g in f.lead_gaps)
-    lag = sorted(g for f in figures for g in f.lag_gaps)
-    median = lambda v: v[len(v) // 2] if len(v) % 2 else (0.5 * (v[len(v) // 2 - 1] + v[len(v) // 2]) if v else float("nan"))  # noqa: E731
+    lead = [g for f in figures for g in f.lead_gaps]
+    lag = [g for f in figures for g in f.lag_gaps]
+    median = lambda v: float(np.median(v)) if v else float("nan")  # noqa: E731 - NaN: no such change
     right = sum(f.right_lane_share * f.km for f in figures) / km if km else float("nan")
     return {"km": km, "lane_changes": changes, "per_km": changes / km if km else float("nan"),
             "lead_gap": median(lead), "lag_gap": median(lag), "right_lane_share": right}
@@ -60,7 +65,7 @@ def main() -> int:
     ap.add_argument("--duration", type=float, default=60.0, help="s per episode")
     ap.add_argument("--seed", type=int, default=0, help="generate's and calibrate's seed")
     ap.add_argument("--check-seed", type=int, default=1000, help="the bare-sumo run's traffic (not one the fit saw)")
-    ap.add_argument("--check-seconds", type=float, default=3600.0, help="s vehicles enter the road for in the bare-sumo run")
+    ap.add_argument("--check-seconds", type=float, default=7200.0, help="s vehicles enter the road for in the bare-sumo run")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--table", default=None, help="calibrate this lane_changing table instead of generating one")
     ap.add_argument("--out", default=None, help="keep the table, profiles.xml/json and results.json here")
@@ -88,7 +93,11 @@ def main() -> int:
     road = replace(ProbeRoad.from_scenario(load_scenario("lane_changing")), inflow_duration=args.check_seconds)
     ids = [v.get("id") for v in ET.parse(xml_path).getroot().iter("vType")]  # one per profile, in order
     start = time.perf_counter()
-    figures = run_probe_road(road, xml_path.read_text(), ids, seed=args.check_seed)
+    figures = {}
+    for k, style in enumerate(sorted({p.style for p in profiles})):
+        own = [vid for p, vid in zip(profiles, ids) if p.style == style]
+        figures.update(run_probe_road(road, xml_path.read_text(), own, seed=args.check_seed + k))
+    mixed = run_probe_road(road, xml_path.read_text(), ids, seed=args.check_seed + 100)
     timings["bare_sumo_s"] = time.perf_counter() - start
 
     recorded_style = {r["group"]: r for r in lane_change_stats(table, by="style")}
@@ -110,7 +119,8 @@ def main() -> int:
         else:
             error = sim["per_km"] / rec["per_km"] - 1.0
             ok = abs(error) <= TOLERANCE
-        result["styles"][s] = {"recorded": rec, "bare_sumo": sim, "rate_error": error, "within": ok}
+        result["styles"][s] = {"recorded": rec, "bare_sumo": sim, "rate_error": error, "within": ok,
+                               "bare_sumo_mixed": _pooled([mixed[vid] for p, vid in zip(profiles, ids) if p.style == s])}
         if not ok:
             failures.append(f"{s}: bare sumo {sim['per_km']:.2f}/km vs recorded {rec['per_km']:.2f}/km"
                             + (f" ({error:+.0%}, beyond ±{TOLERANCE:.0%})" if error is not None else " (recorded none)"))
@@ -127,15 +137,16 @@ def main() -> int:
     else:
         print(f"lane_changing: {len(table['driver_id'].unique())} drivers, {table['episode_id'].nunique()} episodes; "
               f"generate {timings['generate_s']:.0f} s, calibrate {timings['calibrate_s']:.0f} s, bare sumo {timings['bare_sumo_s']:.0f} s "
-              f"(seed {args.check_seed}, {args.check_seconds:g} s inflow); files in {out}")
+              f"(seeds {args.check_seed}+, {args.check_seconds:g} s inflow per run); files in {out}")
         gap = lambda v: "-" if v != v else f"{v:.0f}"  # noqa: E731 - NaN: no such change
         print(f"{'style':<14}{'rec /km':>9}{'sumo /km':>10}{'error':>8}{'rec lead/lag m':>16}{'sumo lead/lag m':>17}"
-              f"{'rec right':>10}{'sumo right':>11}{'sumo km':>9}")
+              f"{'rec right':>10}{'sumo right':>11}{'sumo km':>9}{'mixed /km':>11}")
         for s, r in result["styles"].items():
             rec, sim = r["recorded"], r["bare_sumo"]
             err = "-" if r["rate_error"] is None else f"{r['rate_error']:+.0%}"
             print(f"{s:<14}{rec['per_km']:>9.2f}{sim['per_km']:>10.2f}{err:>8}{gap(rec['lead_gap']) + '/' + gap(rec['lag_gap']):>16}"
-                  f"{gap(sim['lead_gap']) + '/' + gap(sim['lag_gap']):>17}{rec['right_lane_share']:>10.0%}{sim['right_lane_share']:>11.0%}{sim['km']:>9.0f}")
+                  f"{gap(sim['lead_gap']) + '/' + gap(sim['lag_gap']):>17}{rec['right_lane_share']:>10.0%}{sim['right_lane_share']:>11.0%}{sim['km']:>9.0f}"
+                  f"{r['bare_sumo_mixed']['per_km']:>11.2f}")
         print("per driver (recorded /km -> bare sumo /km; LC2013 lcSpeedGain/lcCooperative/lcAssertive/lcKeepRight):")
         for d, r in result["drivers"].items():
             lc = r["lc2013"] or {}

@@ -323,10 +323,14 @@ def calibrate(
     workers = max(1, min(workers or multiprocessing.cpu_count(), len(drivers)))
     settings = {"version": STORE_VERSION, "pooled": pooled, "fit_delta": fit_delta, "seed": seed, "maxiter": maxiter, "popsize": popsize}
     lane_targets, probe_road = _lane_change_setup(table)
+    lane_key = None
     if lane_targets is not None:
-        from driverstyle.lane_calibrate import FIT_VERSION
+        from driverstyle.lane_calibrate import fit_settings
 
-        settings["lane_change_fit"] = FIT_VERSION  # only then: stored fits of other tables stay valid
+        # Entries of a table with lane changes also hold its LC2013 fit (only then: stored fits of
+        # other tables stay valid). That fit has its own key: a new LC2013 search refits it alone.
+        settings["lane_change_fit"] = 1
+        lane_key = fit_settings(probe_road)
     kept = _Store(Path(store) if store is not None else None, settings)
     shared = _Shared(segments=by_driver, fit_delta=fit_delta, seed=seed, maxiter=maxiter, popsize=popsize, fits={},
                      references={d: rules[d].reference_speed for d in drivers}, lane_targets=lane_targets, probe_road=probe_road)
@@ -353,7 +357,8 @@ def calibrate(
     todo = []
     for d in drivers:
         entry = kept.get(d, digests[d])
-        if entry is not None and entry.get("check") is not None and (lane_targets is None or entry.get("lane_change") is not None):
+        if entry is not None and entry.get("check") is not None and (
+                lane_targets is None or (entry.get("lane_change") or {}).get("key") == lane_key):
             done[d] = entry
             continue
         if pooled:
@@ -363,7 +368,7 @@ def calibrate(
         todo.append(d)
 
     def store_result(d: str, result: dict) -> None:
-        extra = {"lane_change": result["lane_change"]} if result.get("lane_change") is not None else {}
+        extra = {"lane_change": {**result["lane_change"], "key": lane_key}} if result.get("lane_change") is not None else {}
         kept.put(d, digests[d], fit=result["fit"], check=result["check"], **extra)
 
     # Longest drivers first: the last task to finish is a short one (results do not depend on the order).
@@ -391,7 +396,7 @@ def calibrate(
             segments=len(segments) if pooled else len(by_driver[d]), replay_steps=fit["replay_steps"],
             reference_speed=rules[d].reference_speed,
             lane_change=dict(lc["params"]) if lc else None,
-            lane_change_fit={k: v for k, v in lc.items() if k != "params"} if lc else None,
+            lane_change_fit={k: v for k, v in lc.items() if k not in ("params", "key")} if lc else None,
         ))
     if errors:
         raise DriversFailedError("calibrate", errors, profiles)

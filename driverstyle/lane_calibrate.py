@@ -13,9 +13,11 @@ probes with the driver's calibrated IDM, many candidates in one run, and scored 
    lcAssertive and lcCooperative at SUMO's default 1);
 2. a finer grid around the best of 1, with lcAssertive (the gaps accepted) and lcCooperative
    varied at that point;
-3. the best few of 1–2 measured again on fresh traffic (another seed), their figures pooled
-   over both runs, and the best pooled one taken: a candidate that was lucky once is not kept
-   for it.
+3. the best few of 1–2 measured again on fresh traffic (another seed), and the one whose
+   *worse* loss of its two runs is lowest taken (its figures pooled over both): a candidate that
+   was lucky once is not kept for it, nor one whose rate swings between runs (LC2013 with a high
+   lcSpeedGain and no keep-right can stay in one lane in some traffic and flip between lanes in
+   other).
 
 A driver recorded without a lane change gets :data:`~driverstyle.sim.lc2013.NO_LANE_CHANGES`
 (no change for speed, to cooperate or to keep right) without a run.
@@ -40,11 +42,18 @@ RIGHT_WEIGHT = 1.0
 #: Stage 1's grid, and how many of the best are measured again in stage 3.
 SPEED_GAINS = (0.2, 1.0, 3.0, 10.0)
 KEEP_RIGHTS = (0.0, 0.3, 1.0, 3.0)
-RECHECKED = 4
-#: Seconds vehicles enter the probe road for, per run.
-INFLOW_SECONDS = 1800.0
-#: Bump when a change alters what a fit would be (calibrate's store then fits again).
-FIT_VERSION = 1
+RECHECKED = 6
+#: Seconds vehicles enter the probe road for, per run (with the probe road's 10 % probes, ~10
+#: probes, ~40 km, per candidate of a 16-candidate run).
+INFLOW_SECONDS = 3600.0
+#: Bump when a change alters what a fit would be (calibrate's store then fits the LC2013 again).
+FIT_VERSION = 3
+
+
+def fit_settings(road: ProbeRoad) -> dict:
+    """What a stored LC2013 fit is valid for: this search's version and settings, and the road."""
+    return {"version": FIT_VERSION, "inflow_seconds": INFLOW_SECONDS, "speed_gains": list(SPEED_GAINS),
+            "keep_rights": list(KEEP_RIGHTS), "rechecked": RECHECKED, "road": repr(road)}
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -127,6 +136,7 @@ def fit_lane_changes(target: LaneChangeTargets, vtype_for, *, road: ProbeRoad, s
         return {"params": dict(NO_LANE_CHANGES), "recorded": _clean(recorded), "simulated": None, "loss": None, "sumo_runs": 0}
     road = replace(road, inflow_duration=INFLOW_SECONDS)
     measured: dict[tuple, ProbeFigures] = {}
+    each_run: dict[tuple, list[ProbeFigures]] = {}
     runs = 0
 
     def measure(cands: list[tuple], run_seed: int, pool: bool) -> None:
@@ -138,6 +148,7 @@ def fit_lane_changes(target: LaneChangeTargets, vtype_for, *, road: ProbeRoad, s
         runs += 1
         for c, i in zip(cands, ids):
             measured[c] = _pool(measured[c], figs[i]) if pool and c in measured else figs[i]
+            each_run[c] = each_run.get(c, []) + [figs[i]] if pool else [figs[i]]
 
     def best(n: int) -> list[tuple]:
         return sorted(measured, key=lambda c: (lane_change_loss(measured[c], target), c))[:n]
@@ -149,7 +160,7 @@ def fit_lane_changes(target: LaneChangeTargets, vtype_for, *, road: ProbeRoad, s
     measure(around, seed + 1, pool=False)
     finalists = best(RECHECKED)
     measure(finalists, seed + 2, pool=True)
-    chosen = min(finalists, key=lambda c: (lane_change_loss(measured[c], target), c))
+    chosen = min(finalists, key=lambda c: (max(lane_change_loss(f, target) for f in each_run[c]), c))
     fig = measured[chosen]
     simulated = {"lane_changes": fig.lane_changes, "km": fig.km, "per_km": fig.per_km, "lead_gap": fig.lead_gap,
                  "lag_gap": fig.lag_gap, "right_lane_share": fig.right_lane_share}

@@ -92,7 +92,7 @@ def test_probe_road_counts_an_eager_vtypes_changes_and_none_of_a_vtype_without_d
     from driverstyle.sim.sumo import idm_vtype_attributes
     from driverstyle.types import IDMParams
 
-    road = ProbeRoad.from_scenario(load_scenario("lane_changing"), inflow_duration=300.0)
+    road = ProbeRoad.from_scenario(load_scenario("lane_changing"), inflow_duration=600.0)
     idm = IDMParams(accel=2.5, decel=3.0, tau=0.6, min_gap=2.0, desired_speed=32.0)
     eager = {"lcSpeedGain": 10.0, "lcCooperative": 1.0, "lcAssertive": 1.0, "lcKeepRight": 1.0}
     xml = ("<additional>\n" + "".join(f'<vType id="{name}" {idm_vtype_attributes(idm)} {lc2013_attributes(lc)}/>\n'
@@ -124,7 +124,7 @@ def test_calibrate_writes_each_drivers_lc2013_into_the_vtypes_and_resumes(tmp_pa
     from driverstyle.calibrate import calibrate, read_profiles, store_path, write_profiles
 
     # Short probe-road runs: this test checks the plumbing, the benchmark the figures.
-    monkeypatch.setattr(lane_calibrate, "INFLOW_SECONDS", 300.0)
+    monkeypatch.setattr(lane_calibrate, "INFLOW_SECONDS", 900.0)
     table = generate(scenario="lane_changing", styles=["aggressive", "keep_speed"], drivers_per_style=1, episodes=2,
                      duration=40.0, seed=0, progress=False).table
     assert (table.loc[table["style"] == "aggressive", "lane_change"] != 0).any()

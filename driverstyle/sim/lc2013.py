@@ -80,7 +80,10 @@ class ProbeRoad:
     desired_speed: tuple[float, float]  # m/s, the background's v0, uniform
     background_idm: IDMParams  # a, b, T, s0, δ (v0 drawn from desired_speed)
     vehicle_length: float = 5.0  # m
-    probe_share: float = 0.3
+    # Few probes, so that each drives in the scenario's background traffic as the recorded ego did,
+    # whichever probes (one driver's candidates, or a whole study's drivers) share the road: with
+    # 30 % a fit's rates did not carry over to a road shared by other drivers' probes (README).
+    probe_share: float = 0.1
     inflow_duration: float = 600.0  # s
     warmup: float = 500.0  # m
     end_margin: float = 300.0  # m
