@@ -15,7 +15,8 @@
 
 Prints per style the recorded and the bare-sumo lane changes per km (and per driver), the
 median accepted lead and lag gaps and the right-lane share, and checks: each style's bare-sumo
-rate within ±25 % of its recorded rate (a style recorded without changes: none in SUMO), and
+rate within ±25 % of its recorded rate (a style recorded without changes: below one change per
+100 km in SUMO), and
 the order aggressive > conservative > keep_speed; exits 1 when one fails.
 
     python benchmarks/lane_change_export.py [--drivers-per-style 4] [--episodes 4] [--duration 60]
@@ -45,6 +46,9 @@ from driverstyle.table import read_table, write_table
 
 ORDER = ("aggressive", "conservative", "keep_speed")
 TOLERANCE = 0.25
+#: changes per km below which a style recorded without any lane change counts as making none in
+#: SUMO (one in 100 km: a change forced on a vType without discretionary ones, e.g. to get by).
+NONE_RATE = 0.01
 
 
 def _pooled(figures: list) -> dict:
@@ -114,7 +118,7 @@ def main() -> int:
         sim = _pooled([figures[vid] for p, vid in zip(profiles, ids) if p.style == s])
         rec = recorded_style[s]
         if rec["lane_changes"] == 0:
-            ok = sim["lane_changes"] == 0
+            ok = sim["per_km"] < NONE_RATE
             error = None
         else:
             error = sim["per_km"] / rec["per_km"] - 1.0
@@ -144,7 +148,7 @@ def main() -> int:
         for s, r in result["styles"].items():
             rec, sim = r["recorded"], r["bare_sumo"]
             err = "-" if r["rate_error"] is None else f"{r['rate_error']:+.0%}"
-            print(f"{s:<14}{rec['per_km']:>9.2f}{sim['per_km']:>10.2f}{err:>8}{gap(rec['lead_gap']) + '/' + gap(rec['lag_gap']):>16}"
+            print(f"{s:<14}{rec['per_km']:>9.2f}{sim['per_km']:>10.3f}{err:>8}{gap(rec['lead_gap']) + '/' + gap(rec['lag_gap']):>16}"
                   f"{gap(sim['lead_gap']) + '/' + gap(sim['lag_gap']):>17}{rec['right_lane_share']:>10.0%}{sim['right_lane_share']:>11.0%}{sim['km']:>9.0f}"
                   f"{r['bare_sumo_mixed']['per_km']:>11.2f}")
         print("per driver (recorded /km -> bare sumo /km; LC2013 lcSpeedGain/lcCooperative/lcAssertive/lcKeepRight):")
