@@ -145,3 +145,21 @@ def test_calibrate_writes_each_drivers_lc2013_into_the_vtypes_and_resumes(tmp_pa
     # Resume: the stored fits (IDM and LC2013) come back without any SUMO run.
     monkeypatch.setattr(lane_calibrate, "run_probe_road", None)  # a call would fail
     assert {p.driver_id: p for p in calibrate(table, **kwargs)} == profiles
+
+
+def test_identify_with_demos_adds_the_lane_change_term_to_the_score(lane_table):
+    from driverstyle.identify import identify
+    from driverstyle.learn.model import TrainConfig
+    from driverstyle.learn.train import train
+    from driverstyle.types import DriverstyleError
+
+    model = train(lane_table, config=TrainConfig(epochs=2, seed=0), progress=False)
+    plain = {r["episode_id"]: r for r in identify(model, lane_table)}
+    weighed = identify(model, lane_table, demos=lane_table)
+    assert all("lane_change_nll" in r and np.isfinite(r["lane_change_nll"]) for r in weighed)
+    assert not any("lane_change_nll" in r for r in plain.values())
+    # Where the best driver is unchanged, its score gained exactly the lane-change term.
+    same = [r for r in weighed if r["driver_id"] == plain[r["episode_id"]]["driver_id"]]
+    assert same and all(r["score"] == pytest.approx(plain[r["episode_id"]]["score"] + r["lane_change_nll"]) for r in same)
+    with pytest.raises(DriverstyleError, match="method 'nll'"):
+        identify(model, lane_table, method="replay", demos=lane_table)
