@@ -142,6 +142,16 @@ def test_calibrate_writes_each_drivers_lc2013_into_the_vtypes_and_resumes(tmp_pa
     assert vtypes["driver_keep_speed_00"].get("lcSpeedGain") == "0"
     again = {p.driver_id: p for p in read_profiles(out.with_suffix(".json"))}
     assert again["aggressive_00"].lane_change == aggressive.lane_change
+    # The report's calibration section shows them.
+    from driverstyle.learn.model import TrainConfig
+    from driverstyle.learn.train import train
+    from driverstyle.report.data import _calibration_section, load_profile_rows
+
+    model = train(table, config=TrainConfig(epochs=1, seed=0), progress=False)
+    section = _calibration_section(load_profile_rows(out.with_suffix(".json")), model, table, tmp_path)
+    lc_block = next(b for b in section["blocks"] if str(b.get("title")).startswith("Fitted LC2013"))
+    rows = {r[0]: r for r in lc_block["rows"]}
+    assert rows["aggressive_00"][2] == pytest.approx(aggressive.lane_change["lcSpeedGain"]) and rows["keep_speed_00"][2] == 0.0
     # Resume: the stored fits (IDM and LC2013) come back without any SUMO run.
     monkeypatch.setattr(lane_calibrate, "run_probe_road", None)  # a call would fail
     assert {p.driver_id: p for p in calibrate(table, **kwargs)} == profiles

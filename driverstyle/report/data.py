@@ -457,6 +457,20 @@ def _calibration_section(profile_rows: list[dict], model, table: pd.DataFrame, o
         rec = [[str(r["driver_id"]), *(None if not t else 100.0 * (float(r[k]) - t[f"idm_{k}"]) / t[f"idm_{k}"] for k in IDM_KEYS)]
                for r, t in truths]
         blocks.append(_table("Recovery: fitted − true, relative to true (%)", ["driver", *IDM_HEADERS], rec))
+    fitted_lc = [r for r in profile_rows if r.get("lane_change")]  # profiles of a table with lane changes
+    if fitted_lc:
+        from driverstyle.sim.lc2013 import LC2013_PARAMS
+
+        def figure(r, which, key):
+            return ((r.get("lane_change_fit") or {}).get(which) or {}).get(key)
+
+        blocks.append(_table(
+            "Fitted LC2013 lane changes per driver (probe road in SUMO)",
+            ["driver", "style", *LC2013_PARAMS, "recorded /km", "simulated /km", "lead gap rec / sim (m)", "lag gap rec / sim (m)"],
+            [[str(r["driver_id"]), r.get("style"), *(r["lane_change"].get(k) for k in LC2013_PARAMS),
+              figure(r, "recorded", "per_km"), figure(r, "simulated", "per_km"),
+              _pair(figure(r, "recorded", "lead_gap"), figure(r, "simulated", "lead_gap")),
+              _pair(figure(r, "recorded", "lag_gap"), figure(r, "simulated", "lag_gap"))] for r in fitted_lc]))
     styles = sorted({str(r.get("style")) for r in profile_rows if r.get("style")})
     if styles:
         rows = []
@@ -488,6 +502,11 @@ def _calibration_section(profile_rows: list[dict], model, table: pd.DataFrame, o
         figures.spacing_panels(panels, out / "fig_calibration_replay.png")
         blocks.append(_figure("fig_calibration_replay.png", "Observed and simulated spacing under leader replay, first segment of each driver shown"))
     return {"id": "calibration", "title": "Calibration", "blocks": blocks}
+
+
+def _pair(a, b) -> str:
+    """Two gaps (m) as one cell, "—" for a missing one."""
+    return " / ".join("—" if v is None else f"{v:.1f}" for v in (a, b))
 
 
 def _crosscheck_section(results: list[dict]) -> dict:
