@@ -25,6 +25,11 @@ from driverstyle.types import DriverstyleError
 
 STAT_COLUMNS = ("episodes", "avg_speed", "mean_gap", "total_distance", "collisions")
 STAT_HEADERS = ("episodes", "avg speed (m/s)", "mean gap (m)", "total distance (m)", "collisions")
+#: The lane-change block (tables with the lane-change columns): keys of metrics.group_stats.
+LANE_CHANGE_STAT_KEYS = ("lane_changes", "lane_changes_per_km", "lead_gap_median", "lead_gap_mean", "lag_gap_median",
+                         "lag_gap_mean", "right_lane_share")
+LANE_CHANGE_HEADERS = ("lane changes", "per km", "lead gap, median (m)", "lead gap, mean (m)", "lag gap, median (m)",
+                       "lag gap, mean (m)", "share in the right lane")
 IDM_KEYS = ("accel", "decel", "tau", "min_gap", "desired_speed", "delta")
 IDM_HEADERS = ("a (m/s²)", "b (m/s²)", "T (s)", "s0 (m)", "v0 (m/s)", "δ")
 REPLAY_DRIVERS = 3  # drivers whose observed and simulated spacing are plotted
@@ -190,9 +195,15 @@ def _data_section(table: pd.DataFrame, warning: str | None) -> dict:
     ]
     blocks = [_warning(warning)] if warning else []
     blocks.append(_table("Demonstrations", ["quantity", "value"], facts))
+    by_style = group_stats(table, by="style") if has_style else []
+    by_driver = group_stats(table, by="driver")
     if has_style:
-        blocks.append(_table("Per style (Table 2)", ["style", *STAT_HEADERS], _stat_rows(group_stats(table, by="style"))))
-    blocks.append(_table("Per driver", ["driver", *STAT_HEADERS], _stat_rows(group_stats(table, by="driver"))))
+        blocks.append(_table("Per style (Table 2)", ["style", *STAT_HEADERS], _stat_rows(by_style)))
+    blocks.append(_table("Per driver", ["driver", *STAT_HEADERS], _stat_rows(by_driver)))
+    if "lane_changes_per_km" in by_driver[0]:  # the table has the lane-change columns (metrics.group_stats)
+        for title, what, rows in (("Lane changes per style", "style", by_style), ("Lane changes per driver", "driver", by_driver)):
+            if rows:
+                blocks.append(_table(title, [what, *LANE_CHANGE_HEADERS], [[r["group"], *(r[k] for k in LANE_CHANGE_STAT_KEYS)] for r in rows]))
     return {"id": "data", "title": "Data", "blocks": blocks}
 
 
@@ -446,6 +457,20 @@ def _calibration_section(profile_rows: list[dict], model, table: pd.DataFrame, o
         rec = [[str(r["driver_id"]), *(None if not t else 100.0 * (float(r[k]) - t[f"idm_{k}"]) / t[f"idm_{k}"] for k in IDM_KEYS)]
                for r, t in truths]
         blocks.append(_table("Recovery: fitted − true, relative to true (%)", ["driver", *IDM_HEADERS], rec))
+    fitted_lc = [r for r in profile_rows if r.get("lane_change")]  # profiles of a table with lane changes
+    if fitted_lc:
+        from driverstyle.sim.lc2013 import LC2013_PARAMS
+
+        def figure(r, which, key):
+            return ((r.get("lane_change_fit") or {}).get(which) or {}).get(key)
+
+        blocks.append(_table(
+            "Fitted LC2013 lane changes per driver (probe road in SUMO)",
+            ["driver", "style", *LC2013_PARAMS, "recorded /km", "simulated /km", "lead gap rec / sim (m)", "lag gap rec / sim (m)"],
+            [[str(r["driver_id"]), r.get("style"), *(r["lane_change"].get(k) for k in LC2013_PARAMS),
+              figure(r, "recorded", "per_km"), figure(r, "simulated", "per_km"),
+              _pair(figure(r, "recorded", "lead_gap"), figure(r, "simulated", "lead_gap")),
+              _pair(figure(r, "recorded", "lag_gap"), figure(r, "simulated", "lag_gap"))] for r in fitted_lc]))
     styles = sorted({str(r.get("style")) for r in profile_rows if r.get("style")})
     if styles:
         rows = []
@@ -477,6 +502,11 @@ def _calibration_section(profile_rows: list[dict], model, table: pd.DataFrame, o
         figures.spacing_panels(panels, out / "fig_calibration_replay.png")
         blocks.append(_figure("fig_calibration_replay.png", "Observed and simulated spacing under leader replay, first segment of each driver shown"))
     return {"id": "calibration", "title": "Calibration", "blocks": blocks}
+
+
+def _pair(a, b) -> str:
+    """Two gaps (m) as one cell, "—" for a missing one."""
+    return " / ".join("—" if v is None else f"{v:.1f}" for v in (a, b))
 
 
 def _crosscheck_section(results: list[dict]) -> dict:
