@@ -253,24 +253,27 @@ def policy_features(speed: np.ndarray, gap: np.ndarray, leader_speed: np.ndarray
 
 
 def next_speed(speed: np.ndarray, scaled_accel: np.ndarray, k: np.ndarray, cap: np.ndarray, decel: np.ndarray, dt: float,
-               *, comfortable: bool = True, safe_bound: np.ndarray | None = None) -> np.ndarray:
+               *, comfortable: bool = True) -> np.ndarray:
     """The commanded speed (m/s): the policy's acceleration back in real units (÷ k), never
     below 0 and never accelerating above ``cap`` (the lane's limit × the vehicle's speed
     factor). A vehicle above the cap (its lane has just become slower) brakes toward it at
     ``decel`` (m/s², its vType's comfortable deceleration) rather than in one step.
 
-    With ``comfortable`` (SUMO's safe speed on) the policy brakes harder than ``decel`` only
-    where its safety cap asks for it (``safe_bound``, m/s² in the scaled world: the model's
-    :meth:`~driverstyle.learn.model.StyleBCModel.safe_bound`; None: never), as SUMO's own
-    car-following models brake harder than their decel only when a collision would follow
-    otherwise. The policies' IDM prior, like the IDM, asks for up to the cap's maximum
-    deceleration when a car cuts in well inside its desired gap with nothing to fear (a faster
-    car 11 m ahead at 27 m/s, on the bottleneck's merge), and SUMO logs each such step as an
-    emergency braking."""
+    With ``comfortable`` (SUMO's safe speed on) the policy itself never brakes harder than
+    ``decel``: harder braking is SUMO's safe speed's, which applies it only when a collision
+    would follow otherwise, as in SUMO's own car-following models. The policies' IDM prior, like
+    the IDM, asks for up to the cap's maximum deceleration when a car cuts in well inside its
+    desired gap with nothing to fear (a faster car 11 m ahead at 27 m/s, on the bottleneck's
+    merge), and SUMO logs each such step as an emergency braking. On ``traffic``'s bottleneck
+    (the shared NGSIM drivers' default model): 23 warnings without this bound, 31 when the
+    policy's own safety cap may still brake harder, 0 with it. The bound costs capacity there:
+    SUMO's safe speed lowers 3.0 % of the learned steps against 0.4 %, and the discharge is 1,598
+    against 2,130 veh/h/lane (queue 976 against 653 m), as a policy that asks for −9 m/s² brakes
+    at ``decel`` for as long as the over-reaction lasts (an IDM prior that does not over-react,
+    e.g. Kesting's ACC with its constant-acceleration heuristic, is the fix at the root)."""
     wanted = speed + scaled_accel / k * dt
     if comfortable:
-        must = -decel if safe_bound is None else np.minimum(-decel, safe_bound / k)
-        wanted = np.maximum(wanted, speed + must * dt)
+        wanted = np.maximum(wanted, speed - decel * dt)
     ceiling = np.maximum(cap, speed - decel * dt)
     return np.clip(wanted, 0.0, ceiling)
 
@@ -622,8 +625,7 @@ def _loop(config, model, work, assignment, resolved, *, tracked, stream, record,
                     clock = time.perf_counter()
                     accel = policy(feats, tracked.driver[rows])
                     spent["policy"] += time.perf_counter() - clock
-                    target = next_speed(state.speed[rows], accel, k, cap, tracked.decel[rows], dt, comfortable=sumo_safety,
-                                        safe_bound=model.safe_bound(feats) if sumo_safety else None)
+                    target = next_speed(state.speed[rows], accel, k, cap, tracked.decel[rows], dt, comfortable=sumo_safety)
                     if cooperate:
                         target, yielding = lane_change_yield(target, state.speed[rows], state.sumo_speed[rows], commanded[rows],
                                                              last_speed[rows] + tracked.accel[rows] * dt, tracked.decel[rows], dt)

@@ -146,8 +146,6 @@ def test_speed_limit_transfer():
     hard = dict(k=np.ones(2), cap=np.array([30.0, 30.0]), decel=np.array([4.5, 3.0]), dt=0.1)
     np.testing.assert_allclose(next_speed(np.array([27.0, 27.0]), np.array([-9.0, -9.0]), **hard), [26.55, 26.7])
     np.testing.assert_allclose(next_speed(np.array([27.0, 27.0]), np.array([-9.0, -2.0]), **hard, comfortable=False), [26.1, 26.8])
-    # ... and where the policy's own safety cap asks for more (its bound, scaled world), it brakes that hard
-    np.testing.assert_allclose(next_speed(np.array([27.0, 27.0]), np.array([-9.0, -9.0]), **hard, safe_bound=np.array([-8.0, 1.0])), [26.2, 26.7])
 
 
 def test_learned_vehicles_never_exceed_the_limit_on_the_grid(world, tmp_path):

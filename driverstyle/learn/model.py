@@ -211,18 +211,12 @@ class StyleBCModel:
             raise DriverstyleError(f"features must have {self.n_features} columns ({', '.join(FEATURE_NAMES)} × {self.config.history + 1} rows); got shape {np.shape(features)}")
         return obs
 
-    def safe_bound(self, features: np.ndarray) -> np.ndarray | None:
-        """The safety cap's bound (m/s², per row of ``features``): :func:`safe_accel` on the
-        current rows, at least −``max_decel``; None without ``safety``."""
-        if not self.config.safety:
-            return None
-        bound = safe_accel(*row_state(np.asarray(features, dtype=np.float64)), dt=self.dt, decel=self.config.safe_decel, reaction=self.config.safe_reaction)
-        return np.maximum(bound, -self.config.max_decel)
-
     def cap(self, features: np.ndarray, accel: np.ndarray) -> np.ndarray:
-        """``accel`` capped by :meth:`safe_bound` (with ``safety``), never braking harder than ``max_decel``."""
-        bound = self.safe_bound(features)
-        return accel if bound is None else np.maximum(np.minimum(accel, bound), -self.config.max_decel)
+        """``accel`` capped by :func:`safe_accel` on the current rows of ``features`` (with ``safety``)."""
+        if not self.config.safety:
+            return accel
+        bound = safe_accel(*row_state(np.asarray(features, dtype=np.float64)), dt=self.dt, decel=self.config.safe_decel, reaction=self.config.safe_reaction)
+        return np.maximum(np.minimum(accel, bound), -self.config.max_decel)
 
     def act_rows(self, table: pd.DataFrame, driver_id: str | None) -> np.ndarray:
         """Open-loop accelerations (m/s²) on a table's rows, as driver ``driver_id`` (ignored by
