@@ -132,3 +132,34 @@ def test_a_model_file_written_while_the_prior_kept_its_own_copy_still_loads():
     got = old.act(np.array(expected["features"]), np.array(expected["driver_index"]))
     np.testing.assert_allclose(got, expected["accel"], atol=1e-6)
     np.testing.assert_allclose(MeanPolicy(old)(np.array(expected["features"]), np.array(expected["driver_index"])), expected["accel"], atol=1e-4)
+
+
+def test_the_default_policy_keeps_each_styles_gap_order_at_speeds_never_demonstrated(table):
+    """Simulated styles train with the idm prior by default (recipe.default_config), and the
+    styles' equilibrium gaps keep their order behind a leader at 10 m/s, half the slowest speed of
+    the demonstrations (aggressive T 0.6 s, conservative 1.5 s); the paper's network is asked
+    for by name."""
+    from driverstyle.learn.recipe import default_config, learn
+
+    assert default_config(table).prior == "idm" and default_config(table, prior="none").prior == "none"
+    model = learn(table, config=default_config(table, epochs=10, shared_sizes=(32, 32), policy_sizes=(16,)), progress=False)
+    assert model.config.prior == "idm"
+    gaps = np.linspace(2.0, 80.0, 400)
+    speed = 10.0
+    obs = np.stack([np.full_like(gaps, speed), gaps, np.zeros_like(gaps), np.ones_like(gaps)], axis=1)
+    equilibrium = {}
+    for style in ("aggressive", "conservative"):
+        drivers = sorted(d for d, s in model.driver_styles.items() if s == style)
+        index = model.lookup(drivers)
+        # the gap at which each driver stops braking behind an equally fast leader
+        found = [gaps[np.argmax(model.act(obs, np.full(len(gaps), i)) >= 0.0)] for i in index]
+        equilibrium[style] = float(np.median(found))
+    assert equilibrium["aggressive"] < 0.9 * equilibrium["conservative"], equilibrium
+    # ... near each style's own IDM equilibrium gap at that speed, (s0 + vT) / √(1 − (v/v0)^δ): the
+    # paper's network, trained alike, stops braking at 49 and 75 m (against 8 and 19 m)
+    from driverstyle.styles import BUILTIN_STYLES
+
+    for style, gap in equilibrium.items():
+        p = BUILTIN_STYLES[style].prototype
+        expected = (p.min_gap + speed * p.tau) / np.sqrt(1.0 - (speed / p.desired_speed) ** p.delta)
+        assert expected / 2 < gap < 2 * expected, (style, gap, expected)
