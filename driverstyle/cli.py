@@ -525,7 +525,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="optimiser steps of --finetune-replay (default: 60 with the idm prior, 40 otherwise)")
     p.add_argument("--prior", choices=PRIORS, default=None,
                    help="policy: none (the paper's network) or idm (IDM plus a bounded learned residual, a style vector "
-                        "is the driver's IDM parameters); default: idm for real drivers with stylebc or bc, none otherwise")
+                        "is the driver's IDM parameters); default: idm for stylebc and bc with one vector per driver, none with --styles N")
     p.add_argument("--lane-changes", action=argparse.BooleanOptionalAction, default=None,
                    help="stylebc, bc: learn lane-change decisions too (a keep/left/right head beside accel; the table needs "
                         "the lane-change columns); default: on exactly when the table has lane changes")
