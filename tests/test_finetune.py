@@ -142,7 +142,7 @@ def test_cli_fine_tunes_and_identifies_by_replay(demos, tmp_path, capsys):
 
     table, out = tmp_path / "demos.parquet", tmp_path / "m.pt"
     write_table(demos, table)
-    small = ["--epochs", "3", "--shared-sizes", "32", "32", "--policy-sizes", "16", "--style-dim", "4", "--history", "3", "--quiet"]
+    small = ["--epochs", "3", "--shared-sizes", "32", "32", "--policy-sizes", "16", "--prior", "none", "--style-dim", "4", "--history", "3", "--quiet"]
     assert main(["train", str(table), "--algo", "gail", "--finetune-replay", "--out", str(out), *small]) == 2
     assert "does not go with --algo gail" in capsys.readouterr().err and not out.exists()
     assert main(["train", str(table), "--finetune-replay", "--finetune-steps", "5", "--out", str(out), *small]) == 0
