@@ -19,7 +19,6 @@ FCD positions: ``leaderGap`` = leader rear − ego front, minGap not taken off),
 from __future__ import annotations
 
 import math
-import subprocess
 import tempfile
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
@@ -28,7 +27,7 @@ from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
-from driverstyle.types import GAP_RANGE, DriverstyleError, IDMParams, SimulationError
+from driverstyle.types import GAP_RANGE, DriverstyleError, IDMParams
 
 #: LC2013's parameters that calibrate fits, with their (low, high) search bounds (dimensionless;
 #: SUMO's defaults: 1, 1, 1, 1). lcSpeedGain: eagerness to change for speed; lcCooperative:
@@ -194,6 +193,7 @@ def run_probe_road(road: ProbeRoad, vtypes_xml: str, vtype_ids: list[str], *, se
     """Run the ``sumo`` binary on the probe road with the vTypes of ``vtypes_xml`` (an additional
     file's text: ``<additional>`` with ``<vType>`` elements, e.g. ``profiles.xml``) as probes of
     ``vtype_ids``; SUMO's ``--seed`` and the arrivals from ``seed``. Returns each vType's figures."""
+    from driverstyle.sim.network import run_tool
     from driverstyle.sim.sumo import _ensure_sumo_home, sumo_binary
 
     _ensure_sumo_home()
@@ -206,10 +206,7 @@ def run_probe_road(road: ProbeRoad, vtypes_xml: str, vtype_ids: list[str], *, se
                 "--lanechange-output", str(folder / "lc.xml"), "--tripinfo-output", str(folder / "trips.xml"),
                 "--device.tripinfo.probability", "1", "--collision.action", "warn", "--no-step-log", "true",
                 "--no-warnings", "true", "--time-to-teleport", "300"]
-        done = subprocess.run(args, capture_output=True, text=True, check=False)
-        if done.returncode != 0:
-            tail = (done.stderr or done.stdout).strip().splitlines()[-1:] or [str(done.returncode)]
-            raise SimulationError(f"sumo on the probe road failed: {tail[0][:200]}")
+        run_tool(args, "sumo on the probe road")
         return _figures(road, folder, vtype_ids)
 
 

@@ -508,12 +508,15 @@ def _sumocfg(path: Path, *, net: str, routes: str, step_length: float, end: floa
     return path
 
 
-def _run_tool(args: list[str], what: str) -> None:
+def run_tool(args: list[str], what: str) -> None:
+    """Run one of SUMO's programs (``args``); a failure raises SimulationError naming ``what``
+    and the program's last line of output."""
     import subprocess
 
     done = subprocess.run(args, capture_output=True, text=True, check=False)
     if done.returncode != 0:
-        raise SimulationError(f"{what} failed: {(done.stderr or done.stdout).strip().splitlines()[-1:]}")
+        tail = (done.stderr or done.stdout).strip().splitlines()[-1:] or [f"exit status {done.returncode}"]
+        raise SimulationError(f"{what} failed: {tail[0][:200]}")
 
 
 def build_city_grid(folder: str | os.PathLike, *, blocks: int = 3, block_length: float = 200.0, lanes: int = 1,
@@ -529,12 +532,12 @@ def build_city_grid(folder: str | os.PathLike, *, blocks: int = 3, block_length:
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    _run_tool([sumo_binary("netgenerate"), "--grid", "--grid.number", str(blocks + 1), "--grid.length", f"{block_length:g}",
+    run_tool([sumo_binary("netgenerate"), "--grid", "--grid.number", str(blocks + 1), "--grid.length", f"{block_length:g}",
                "--default.lanenumber", str(lanes), "--default.speed", f"{speed:g}", "--tls.guess", "true",
                "--no-turnarounds", "true", "--seed", str(seed), "-o", str(folder / "grid.net.xml")], "netgenerate")
     (folder / "car.add.xml").write_text(f"<additional>\n    {_CAR_VTYPE.format(factor=1.0, dev=0.1)}\n</additional>\n")
     tools = Path(sumo.SUMO_HOME) / "tools"
-    _run_tool([sys.executable, str(tools / "randomTrips.py"), "-n", str(folder / "grid.net.xml"), "-o", str(folder / "grid.trips.xml"),
+    run_tool([sys.executable, str(tools / "randomTrips.py"), "-n", str(folder / "grid.net.xml"), "-o", str(folder / "grid.trips.xml"),
                "-r", str(folder / "grid.rou.xml"), "--additional-files", str(folder / "car.add.xml"), "--trip-attributes", 'type="car"',
                "-e", f"{trips_until:g}", "-p", f"{period:g}", "--seed", str(seed), "--min-distance", f"{2 * block_length:g}",
                "--validate", "--fringe-factor", "5"], "randomTrips.py")
@@ -551,7 +554,7 @@ def build_highway(folder: str | os.PathLike, *, vehicles: int, length: float = 1
     folder.mkdir(parents=True, exist_ok=True)
     (folder / "highway.nod.xml").write_text(f'<nodes>\n    <node id="start" x="0" y="0"/>\n    <node id="end" x="{length:g}" y="0"/>\n</nodes>\n')
     (folder / "highway.edg.xml").write_text(f'<edges>\n    <edge id="highway" from="start" to="end" numLanes="{lanes}" speed="{speed:g}"/>\n</edges>\n')
-    _run_tool([sumo_binary("netconvert"), "-n", str(folder / "highway.nod.xml"), "-e", str(folder / "highway.edg.xml"),
+    run_tool([sumo_binary("netconvert"), "-n", str(folder / "highway.nod.xml"), "-e", str(folder / "highway.edg.xml"),
                "-o", str(folder / "highway.net.xml"), "--no-turnarounds", "true"], "netconvert")
     rng = np.random.default_rng(seed)
     per_lane = int(np.ceil(vehicles / lanes))
@@ -660,7 +663,7 @@ def _net(folder: Path, name: str, nodes: str, edges: str, connections: str = "",
     if connections:
         (folder / f"{name}.con.xml").write_text(f"<connections>\n{connections}</connections>\n")
         args += ["-x", str(folder / f"{name}.con.xml")]
-    _run_tool(args, "netconvert")
+    run_tool(args, "netconvert")
     return folder / f"{name}.net.xml"
 
 
