@@ -272,10 +272,10 @@ def next_speed(speed: np.ndarray, scaled_accel: np.ndarray, k: np.ndarray, cap: 
     at ``decel`` for as long as the over-reaction lasts (an IDM prior that does not over-react,
     e.g. Kesting's ACC with its constant-acceleration heuristic, is the fix at the root)."""
     wanted = speed + scaled_accel / k * dt
+    comfortable_floor = speed - decel * dt  # the speed after a step of braking at decel
     if comfortable:
-        wanted = np.maximum(wanted, speed - decel * dt)
-    ceiling = np.maximum(cap, speed - decel * dt)
-    return np.clip(wanted, 0.0, ceiling)
+        wanted = np.maximum(wanted, comfortable_floor)
+    return np.clip(wanted, 0.0, np.maximum(cap, comfortable_floor))
 
 
 def lane_change_yield(target: np.ndarray, speed: np.ndarray, sumo_speed: np.ndarray, commanded: np.ndarray, free: np.ndarray,
