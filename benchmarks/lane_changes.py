@@ -13,11 +13,19 @@ fresh traffic (``drive --scenario lane_changing``, other seeds than the demonstr
 learned decisions applied through libsumo under SUMO's safety check. Per style it prints the
 same figures and checks Style BC's lane changes per km within ±20 % of the experts', its
 median accepted lead and lag gaps within ±15 %, the order kept and 0 collisions; BC, which has
-no style vector, is shown beside it. Exits 1 when a check fails.
+no style vector, is shown beside it.
+
+Then (``--simulate-vehicles N``, default 300; 0 skips it) Style BC's drivers of all three styles
+mixed drive ``simulate`` on a 10 km 3-lane highway at the scenario's 30 m/s limit (N cars,
+every one learned, drivers drawn uniformly) for ``--simulate-duration`` s, their discretionary
+lane changes the head's: per style the executed changes per km (``run.json``'s
+``lane_changes_by_style``), beside the same run with SUMO's LC2013 deciding
+(``--no-lane-changes``); checks the order of rates and 0 collisions. Exits 1 when a check fails.
 
     python benchmarks/lane_changes.py [--drivers-per-style 4] [--episodes 4] [--duration 60]
                                       [--seed 0] [--style-file F.toml] [--table OUT.parquet]
                                       [--rollouts 10] [--demos IN.parquet] [--prior none|idm]
+                                      [--simulate-vehicles 300] [--simulate-duration 240]
 """
 
 from __future__ import annotations
@@ -46,6 +54,8 @@ def main() -> int:
     ap.add_argument("--rollouts", type=int, default=10, help="rollouts per driver of the learned clones (0: none)")
     ap.add_argument("--demos", default=None, help="read the demonstrations from this table instead of recording them")
     ap.add_argument("--prior", choices=("none", "idm"), default=None, help="the learned policies' prior (default: train's for the table)")
+    ap.add_argument("--simulate-vehicles", type=int, default=300, help="cars on simulate's mixed-style highway (0: skip it)")
+    ap.add_argument("--simulate-duration", type=float, default=240.0, help="s of simulate's mixed-style highway")
     args = ap.parse_args()
 
     start = time.perf_counter()
@@ -110,6 +120,8 @@ def _learned(table, experts: dict, args, figures: dict) -> list[str]:
             failures.append(f"{algo}: {result.collisions} collision(s)")
         if algo != "stylebc":
             continue
+        if args.simulate_vehicles:
+            failures += _simulate_mixed(model, args, figures)
         by = {r["group"]: r for r in rows}
         for style, expert in experts.items():
             mine = by.get(style)
@@ -128,6 +140,46 @@ def _learned(table, experts: dict, args, figures: dict) -> list[str]:
         for faster, slower in zip(present, present[1:]):
             if not by[faster]["per_km"] > by[slower]["per_km"]:
                 failures.append(f"stylebc: lane-change rate {faster} {by[faster]['per_km']:.2f}/km is not above {slower} {by[slower]['per_km']:.2f}/km")
+    return failures
+
+
+def _simulate_mixed(model, args, figures: dict) -> list[str]:
+    """``simulate`` with the styles mixed on a 3-lane highway: the head's lane changes, and LC2013's
+    for the same drivers; the order of rates and 0 collisions checked for the head's."""
+    import tempfile
+    from pathlib import Path
+
+    from driverstyle.sim.network import build_highway
+    from driverstyle.simulate import assignment_from_flags, simulate
+
+    failures = []
+    with tempfile.TemporaryDirectory() as work:
+        cfg = build_highway(Path(work) / "highway", vehicles=args.simulate_vehicles, lanes=3, speed=30.0,
+                            duration=args.simulate_duration, seed=args.seed)
+        runs = {}
+        for head in (True, False):
+            start = time.perf_counter()
+            info = simulate(cfg, model, Path(work) / f"run_{head}", assignment=assignment_from_flags(share=1.0), seed=args.seed,
+                            record="none", lane_changes=head, progress=False)
+            runs["head" if head else "lc2013"] = info
+            if not args.json:
+                print(f"
+simulate, mixed styles, {args.simulate_vehicles} cars on a 10 km 3-lane highway for {args.simulate_duration:g} s, "
+                      f"lane changes by {'the head' if head else 'LC2013'} ({time.perf_counter() - start:.0f} s): "
+                      f"{info['collisions']} collisions, {info['teleports']} teleports, {info['emergency_braking_warnings']} emergency braking")
+                print(f"{'style':<14}{'km':>8}{'changes':>9}{'asked':>7}{'per km':>8}")
+                for style, r in info["lane_changes_by_style"].items():
+                    print(f"{style:<14}{r['km']:>8.1f}{r['changes']:>9}{r['requests']:>7}{r['per_km']:>8.2f}")
+    figures["simulate"] = {k: {"lane_changes_by_style": v["lane_changes_by_style"], "collisions": v["collisions"],
+                               "teleports": v["teleports"]} for k, v in runs.items()}
+    head = runs["head"]
+    if head["collisions"]:
+        failures.append(f"simulate (head's lane changes): {head['collisions']} collision(s)")
+    by = head["lane_changes_by_style"]
+    present = [s for s in ORDER if s in by]
+    for faster, slower in zip(present, present[1:]):
+        if not by[faster]["per_km"] > by[slower]["per_km"]:
+            failures.append(f"simulate: lane-change rate {faster} {by[faster]['per_km']:.2f}/km is not above {slower} {by[slower]['per_km']:.2f}/km")
     return failures
 
 

@@ -440,7 +440,8 @@ def _cmd_simulate(args) -> int:
     assignment = load_assignment(args.assign) if args.assign else assignment_from_flags(share=args.share, drivers=args.drivers)
     info = simulate(args.scenario, load(args.model), args.out, assignment=assignment, record=args.record,
                     record_every=args.record_every, seed=args.seed, end=args.end, reference_speed=args.reference_speed,
-                    desired_speed=args.desired_speed, sumo_safety=args.safety == "sumo", model_path=str(args.model), progress=not args.quiet)
+                    desired_speed=args.desired_speed, sumo_safety=args.safety == "sumo", lane_changes=args.lane_changes,
+                    model_path=str(args.model), progress=not args.quiet)
     print(f"wrote {args.out}: {info['inserted']} vehicles inserted, {info['arrived']} arrived, {info['learned']} learned; "
           f"{info['collisions']} collisions, {info['teleports']} teleports, {info['emergency_braking_warnings']} emergency-braking warnings; "
           f"{info['vehicle_updates_per_second']:.0f} vehicle updates/s")
@@ -696,6 +697,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--safety", choices=("sumo", "none"), default="sumo",
                    help="sumo: SUMO's safe speed caps the policy (lights, right of way, collisions); "
                         "none: the policy's speeds as they are, its collisions its own (roads without junctions); default: sumo")
+    p.add_argument("--lane-changes", action=argparse.BooleanOptionalAction, default=True,
+                   help="a model with the lane-change head decides its vehicles' discretionary lane changes (default); "
+                        "--no-lane-changes leaves them to SUMO's LC2013")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_simulate)
 

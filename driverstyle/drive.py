@@ -14,14 +14,14 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 import pandas as pd
-import torch
 from tqdm.auto import tqdm
 
 from driverstyle.generate import episode_seed
-from driverstyle.learn.model import MeanPolicy
+from driverstyle.learn.inference import MeanPolicy, one_thread
 from driverstyle.learn.observation import LANE_INPUT_COLUMNS, features_from_arrays, lane_features_from_arrays
 from driverstyle.scenario import DEFAULT_SCENARIO, EpisodeSpec, load_scenario
 from driverstyle.sim.base import FollowerState, run_episode
+from driverstyle.sim.mobil import safe_lane_requests
 from driverstyle.sim.sumo import SumoSim
 from driverstyle.types import POLICY_VTYPE_IDM, DriverstyleError, IDMParams, UnknownDriverError
 
@@ -67,14 +67,8 @@ class PolicyController:
         self._features = features
         if self._mean_action is not None:
             return self._mean_action(features)
-        # A forward pass over a few dozen rows is far faster on one thread: several threads
-        # spin-wait for each other every step, and much worse when the cores are busy.
-        threads = torch.get_num_threads()
-        torch.set_num_threads(1)
-        try:
+        with one_thread():
             return self.model.act(features, self.driver_index, sample=self.sample, rng=self.rng)
-        finally:
-            torch.set_num_threads(threads)
 
 
     def lane_changes(self, state: FollowerState) -> np.ndarray | None:
@@ -84,12 +78,9 @@ class PolicyController:
         if self.lane_rng is None or state.neighbours is None or self._features is None:
             return None
         lanes = lane_features_from_arrays(np.column_stack([state.neighbours[c] for c in LANE_INPUT_COLUMNS]))
-        threads = torch.get_num_threads()
-        torch.set_num_threads(1)
-        try:
-            return self.model.decide_lane_changes(self._features, lanes, self.driver_index if self.model.uses_styles else None, rng=self.lane_rng)
-        finally:
-            torch.set_num_threads(threads)
+        with one_thread():
+            decisions = self.model.decide_lane_changes(self._features, lanes, self.driver_index if self.model.uses_styles else None, rng=self.lane_rng)
+        return safe_lane_requests(decisions, state.neighbours, state.speed)  # the experts' safety criterion
 
 
 def choose_drivers(model, *, driver: str | None = None, style: str | None = None, all_drivers: bool = False) -> list[str]:

@@ -57,7 +57,7 @@ from tqdm.auto import tqdm
 
 from driverstyle import __version__
 from driverstyle.desired_speed import DEFAULT_MODE, DesiredSpeed, desired_speed_rule, transfer_scale
-from driverstyle.learn.model import MeanPolicy
+from driverstyle.learn.inference import MeanPolicy, one_thread
 from driverstyle.learn.observation import features_from_arrays
 from driverstyle.table import atomic_write
 from driverstyle.tomlfile import read_toml
@@ -68,6 +68,7 @@ from driverstyle.types import DriverstyleError, ScenarioError, UnknownDriverErro
 REFERENCE_SPEED = 30.0
 RECORD_CHOICES = ("learned", "all", "none")
 _INTERVENTION_TOLERANCE = 0.05  # m/s; a speed this much below the command was SUMO's, not the policy's
+_LANE_STREAM = 0x1A4E  # the learned lane changes' random stream, apart from the drivers' draws
 _FLUSH_ROWS = 200_000  # rows buffered before a row group goes to disk: bounds the memory
 
 
@@ -304,6 +305,78 @@ def lane_change_yield(target: np.ndarray, speed: np.ndarray, sumo_speed: np.ndar
     return np.where(yielding, np.minimum(target, wish), target), yielding
 
 
+def learned_lane_changes(model, sim, tracked, state, rows: np.ndarray, features: np.ndarray, k: np.ndarray,
+                         rng: np.random.Generator) -> np.ndarray:
+    """The lane-change head's decisions for the controlled vehicles ``rows`` of ``tracked`` at
+    this step (+1 left, −1 right, 0 keep; int64), requested from SUMO.
+
+    The head sees what it saw in training: the observation ``features`` the accelerations came
+    from, and the neighbours on both sides (:meth:`NetworkSim.neighbours`), in the same scaled
+    world (gaps and relative speeds × ``k``, the speed-limit transfer). The draw
+    (:meth:`StyleBCModel.decide_lane_changes`) is one per step, at the model's dt, as the head's
+    probabilities are per step. A decision is asked of SUMO only where MOBIL's safety criterion
+    holds (:func:`~driverstyle.sim.mobil.safe_lane_requests`); SUMO executes it where it causes no
+    immediate collision (:data:`~driverstyle.sim.sumo.LANE_CHANGE_MODE_LEARNED`), and keeps the
+    strategic changes a route needs; the vehicles' speeds stay the policy's."""
+    from driverstyle.learn.observation import LANE_INPUT_COLUMNS, lane_features_from_arrays
+    from driverstyle.sim.mobil import safe_lane_requests
+    from driverstyle.types import LANE_SIDES, lane_exists_column
+
+    ids = [tracked.ids[i] for i in rows.tolist()]
+    where, vclass = state.row[rows], tracked.vclass[rows]
+    columns = {c: np.empty(len(rows)) for c in LANE_INPUT_COLUMNS}
+    for cls in dict.fromkeys(vclass.tolist()):  # one search per vClass (the lanes it may use)
+        which = np.flatnonzero(vclass == cls)
+        found = sim.neighbours([ids[i] for i in which.tolist()], where[which], cls)
+        for c in LANE_INPUT_COLUMNS:
+            columns[c][which] = found[c]
+    flags = {lane_exists_column(side) for side in LANE_SIDES}
+    lanes = lane_features_from_arrays(np.column_stack([columns[c] if c in flags else columns[c] * k for c in LANE_INPUT_COLUMNS]))
+    with one_thread():
+        decisions = model.decide_lane_changes(features, lanes, tracked.driver[rows] if model.uses_styles else None, rng=rng)
+    # Safety in real units (the unscaled gaps and speeds): a decision the experts' criterion refuses is not asked for.
+    decisions = safe_lane_requests(decisions, columns, state.speed[rows])
+    sim.request_lane_changes(ids, decisions)
+    return decisions
+
+
+class _LaneLog:
+    """The learned vehicles' lane changes per driver (a last slot for −1, the population): those
+    SUMO executed (the lane index changed while the edge stayed; strategic ones included), those
+    the head asked for, and the distance driven (m)."""
+
+    def __init__(self, drivers: int) -> None:
+        self.changes = np.zeros(drivers + 1, dtype=np.int64)
+        self.requests = np.zeros(drivers + 1, dtype=np.int64)
+        self.metres = np.zeros(drivers + 1)
+
+    def moved(self, tracked, state, rows: np.ndarray, dt: float) -> None:
+        lane, edge = state.lane[rows], state.edge[rows]
+        changed = (edge == tracked.last_edge[rows]) & (lane != tracked.last_lane[rows]) & (edge >= 0)
+        np.add.at(self.changes, tracked.driver[rows], changed)
+        np.add.at(self.metres, tracked.driver[rows], np.nan_to_num(state.speed[rows]) * dt)
+        tracked.last_lane[rows], tracked.last_edge[rows] = lane, edge
+
+    def asked(self, driver: np.ndarray, decisions: np.ndarray) -> None:
+        np.add.at(self.requests, driver, decisions != 0)
+
+    def by_style(self, model) -> dict[str, dict]:
+        """Per style (``population`` for −1, ``""`` for drivers without one): ``changes``,
+        ``requests``, ``km`` and ``per_km`` (executed changes per km)."""
+        out: dict[str, dict] = {}
+        names = [model.driver_styles.get(d) or "" for d in model.driver_ids] + ["population"]
+        for name, changes, requests, metres in zip(names, self.changes, self.requests, self.metres):
+            if metres <= 0:
+                continue
+            row = out.setdefault(name, {"changes": 0, "requests": 0, "km": 0.0})
+            row["changes"] += int(changes)
+            row["requests"] += int(requests)
+            row["km"] += float(metres) / 1000.0
+        for row in out.values():
+            row["per_km"] = row["changes"] / row["km"] if row["km"] > 0 else None
+        return dict(sorted(out.items()))
+
+
 # --------------------------------------------------------------------------------------------
 # The trajectory table, streamed
 # --------------------------------------------------------------------------------------------
@@ -404,12 +477,15 @@ class _Tracked:
         self.key = np.zeros(0, dtype=np.int64)  # episode key in the stream
         self.prev = {k: np.zeros(0) for k in ("t", "position", "speed", "gap", "leader_speed")}
         self.prev_lane = np.zeros(0, dtype=np.int64)
+        self.vclass = np.zeros(0, dtype=object)  # SUMO vClass (the lanes a vehicle may change to)
+        self.last_lane = np.zeros(0, dtype=np.int64)  # lane index and edge at the last control step (−1: none)
+        self.last_edge = np.zeros(0, dtype=np.int64)
         self.has_prev = np.zeros(0, dtype=bool)
         self.segment = np.zeros(0, dtype=np.int64)
 
     def add(self, new: list[dict]) -> None:
         """Append the vehicles that departed in one step, each a dict of ``vid``, ``learned``,
-        ``driver``, ``min_gap``, ``speed_factor``, ``decel``, ``accel``, ``record`` and ``key``: one
+        ``driver``, ``min_gap``, ``speed_factor``, ``decel``, ``accel``, ``record``, ``key`` and ``vclass``: one
         concatenation per array and step rather than per vehicle (a thousand vehicles can
         depart in the first step)."""
         if not new:
@@ -417,7 +493,7 @@ class _Tracked:
         m = len(new)
         self.ids.extend(v["vid"] for v in new)
         column = lambda name, a: np.concatenate([a, np.array([v[name] for v in new], dtype=a.dtype)])  # noqa: E731
-        for name in ("learned", "driver", "min_gap", "speed_factor", "decel", "accel", "record", "key"):
+        for name in ("learned", "driver", "min_gap", "speed_factor", "decel", "accel", "record", "key", "vclass"):
             setattr(self, name, column(name, getattr(self, name)))
         grow = lambda a, value: np.concatenate([a, np.full((m, *a.shape[1:]), value, dtype=a.dtype)])  # noqa: E731
         self.fresh = grow(self.fresh, True)
@@ -426,13 +502,15 @@ class _Tracked:
         self.has_prev = grow(self.has_prev, False)
         self.segment = grow(self.segment, 0)
         self.prev_lane = grow(self.prev_lane, 0)
+        self.last_lane = grow(self.last_lane, -1)
+        self.last_edge = grow(self.last_edge, -1)
         self.hist = {k: grow(v, 0.0) for k, v in self.hist.items()}
         self.prev = {k: grow(v, np.nan) for k, v in self.prev.items()}
 
     def keep(self, mask: np.ndarray) -> None:
         self.ids = list(compress(self.ids, mask))
         for name in ("learned", "driver", "min_gap", "speed_factor", "decel", "accel", "last_speed", "record", "fresh", "commanded", "key",
-                     "has_prev", "segment", "prev_lane"):
+                     "has_prev", "segment", "prev_lane", "vclass", "last_lane", "last_edge"):
             setattr(self, name, getattr(self, name)[mask])
         self.hist = {k: v[mask] for k, v in self.hist.items()}
         self.prev = {k: v[mask] for k, v in self.prev.items()}
@@ -479,6 +557,7 @@ def simulate(
     desired_speed: str = DEFAULT_MODE,
     sumo_safety: bool = True,
     cooperate: bool = True,
+    lane_changes: bool = True,
     model_path: str | None = None,
     progress: bool = True,
 ) -> dict:
@@ -491,7 +570,9 @@ def simulate(
     roads without junctions). ``desired_speed`` and ``reference_speed`` (m/s; default the model's)
     choose the speed-limit transfer (module docstring). ``cooperate=False`` leaves out
     :func:`lane_change_yield` (learned vehicles then ignore SUMO's lane-change speed wishes, as
-    before it existed: for comparisons only). Everything is checked before anything starts; the outputs are built in a temporary folder
+    before it existed: for comparisons only). With ``lane_changes`` a model with the lane-change
+    head decides its vehicles' discretionary lane changes (:func:`learned_lane_changes`); False
+    leaves them to SUMO's LC2013, as for a model without the head. Everything is checked before anything starts; the outputs are built in a temporary folder
     beside ``out`` and moved in at the end, so a failed run leaves nothing behind.
     """
 
@@ -512,7 +593,7 @@ def simulate(
     try:
         info = _run(config, model, work, assignment, resolved, record=record, record_every=record_every, seed=seed,
                     end=end, reference_speed=rule.reference_speed if rule.relative else None, sumo_safety=sumo_safety,
-                    cooperate=cooperate, progress=progress)
+                    cooperate=cooperate, lane_changes=lane_changes, progress=progress)
         info.update(model=model_path, scenario=str(config.path), desired_speed=rule.mode, reference_speed=rule.reference_speed)
         (work / "driverstyle-envelope.add.xml").unlink(missing_ok=True)
         atomic_write(work / "run.json", lambda tmp: tmp.write_text(json.dumps(info, indent=2)))
@@ -525,17 +606,18 @@ def simulate(
 
 
 def _run(config, model, work: Path, assignment: Assignment, resolved: dict, *, record: str, record_every: int, seed: int,
-         end: float | None, reference_speed: float | None, sumo_safety: bool, progress: bool, cooperate: bool = True) -> dict:
+         end: float | None, reference_speed: float | None, sumo_safety: bool, progress: bool, cooperate: bool = True,
+         lane_changes: bool = True) -> dict:
     tracked = _Tracked(int(model.config.history))
     stream = TrajectoryStream(work / "trajectories.parquet") if record != "none" else None
     # The forward runs on one thread (MeanPolicy sees to it: several spin-wait for each other).
     return _loop(config, model, work, assignment, resolved, tracked=tracked, stream=stream, record=record,
                  record_every=record_every, seed=seed, end=end, reference_speed=reference_speed,
-                 sumo_safety=sumo_safety, cooperate=cooperate, progress=progress)
+                 sumo_safety=sumo_safety, cooperate=cooperate, lane_changes=lane_changes, progress=progress)
 
 
 def _loop(config, model, work, assignment, resolved, *, tracked, stream, record, record_every, seed, end, reference_speed,
-          sumo_safety, progress, cooperate=True) -> dict:
+          sumo_safety, progress, cooperate=True, lane_changes=True) -> dict:
     from driverstyle.sim.network import NetworkSim
 
     history = tracked.history
@@ -544,6 +626,9 @@ def _loop(config, model, work, assignment, resolved, *, tracked, stream, record,
     dt = config.step_length
     every_dt = record_every * dt
     policy = MeanPolicy(model)  # the forward of act, its per-driver parts computed once
+    # The learned lane changes' draws: one stream for the run, in the tracked vehicles' order.
+    lane_rng = np.random.default_rng([int(seed) % 2**63, _LANE_STREAM]) if lane_changes and getattr(model, "has_lane_head", False) else None
+    lane_log = _LaneLog(len(model.driver_ids))
     with NetworkSim(config, work, seed=seed, end=end, sumo_safety=sumo_safety) as sim:
         stop = sim.end
         bar = tqdm(total=None if stop is None else round(stop - config.begin, 6), desc="simulate", unit="sim s",
@@ -579,7 +664,7 @@ def _loop(config, model, work, assignment, resolved, *, tracked, stream, record,
                 min_gap = sim.type_value(type_id, "MinGap")
                 speed_factor = sim.speed_factor(vid)
                 if learned:
-                    sim.take_control(vid, type_id)
+                    sim.take_control(vid, type_id, learned_lane_changes=lane_rng is not None)
                     learned_total += 1
                     style = model.driver_styles.get(model.driver_ids[driver]) or ""
                     learned_by_style[style] = learned_by_style.get(style, 0) + 1
@@ -590,6 +675,7 @@ def _loop(config, model, work, assignment, resolved, *, tracked, stream, record,
                     style = (model.driver_styles.get(who) or "") if learned else ""
                     stream.names.append((who, vid, style, vid, type_id, learned))
                 departing.append(dict(vid=vid, learned=learned, driver=driver, min_gap=min_gap, speed_factor=speed_factor,
+                                      vclass=sim.vehicle_class(type_id),
                                       decel=sim.type_value(type_id, "Decel"), accel=sim.type_value(type_id, "Accel"), record=rec, key=key))
             tracked.add(departing)
             if arrived and tracked.ids:
@@ -634,6 +720,10 @@ def _loop(config, model, work, assignment, resolved, *, tracked, stream, record,
                     sim.command(tracked.ids if len(rows) == len(tracked.ids) else list(compress(tracked.ids, control)), target)
                     spent["apply"] += time.perf_counter() - clock
                     tracked.commanded[rows] = target
+                    lane_log.moved(tracked, state, rows, dt)
+                    if lane_rng is not None:
+                        asked = learned_lane_changes(model, sim, tracked, state, rows, feats, k, lane_rng)
+                        lane_log.asked(tracked.driver[rows], asked)
                     over_limit += int(np.count_nonzero(state.speed[rows] > cap + _INTERVENTION_TOLERANCE))
                     controlled_steps += len(rows)
                 if stream is not None and steps % record_every == 0:
@@ -670,6 +760,9 @@ def _loop(config, model, work, assignment, resolved, *, tracked, stream, record,
             "envelope_interventions": interventions,
             "envelope_mean_shortfall": shortfall / interventions if interventions else 0.0,
             "lane_change_yield_steps": yields,
+            # Whose lane changes: the model's head (learned), or SUMO's LC2013 for learned vehicles too.
+            "learned_lane_changes": lane_rng is not None,
+            "lane_changes_by_style": lane_log.by_style(model),
             "running_max": sim.running_max,
             "vehicle_updates": sim.vehicle_updates,
             "wall_seconds": wall,

@@ -178,3 +178,53 @@ def test_sumo_applies_a_requested_lane_change_only_where_it_is_safe():
     assert (left_phase["lane"] == 1).all() and not (rows["lane"] == 2).any()  # refused: a car alongside
     assert (right_phase["lane"] == 0).any()  # the free lane: taken
     assert not rows["collision"].any()
+
+
+def test_safe_lane_requests_keep_safe_gaps_and_refuse_short_ones():
+    """MOBIL's safety criterion on the lane-change columns: a change in front of a fast close
+    follower, behind a close slower leader, alongside a car or into a missing lane is dropped; one
+    into open room is kept."""
+    from driverstyle.sim.mobil import MAX_BRAKING_IMPOSED, REFERENCE_IDM, safe_lane_requests
+    from driverstyle.types import lane_exists_column, neighbour_gap_column, neighbour_speed_column
+
+    n = 6
+    cols = {lane_exists_column("left"): np.array([1, 1, 1, 1, 0, 1], bool), lane_exists_column("right"): np.ones(n, bool)}
+    for side in ("left", "right"):
+        for role in ("leader", "follower"):
+            cols[neighbour_gap_column(side, role)] = np.full(n, np.nan)
+            cols[neighbour_speed_column(side, role)] = np.full(n, np.nan)
+    lag, lag_v = cols[neighbour_gap_column("left", "follower")], cols[neighbour_speed_column("left", "follower")]
+    lead, lead_v = cols[neighbour_gap_column("left", "leader")], cols[neighbour_speed_column("left", "leader")]
+    lag[1], lag_v[1] = 8.0, 3.0  # a faster car 8 m behind on the left
+    lead[2], lead_v[2] = 10.0, -8.0  # a much slower car 10 m ahead on the left
+    lag[3], lag_v[3] = -1.0, 0.0  # alongside
+    lag[5], lag_v[5], lead[5], lead_v[5] = 120.0, 0.0, 150.0, 0.0  # open room
+    speed = np.full(n, 25.0)
+    kept = safe_lane_requests(np.ones(n, dtype=np.int64), cols, speed)
+    assert kept.tolist() == [1, 0, 0, 0, 0, 1]
+    # The bound is the criterion's: at 8 m the imposed braking exceeds it by far, and a looser bound keeps the change.
+    assert safe_lane_requests(np.ones(n, dtype=np.int64), cols, speed, max_braking_imposed=1e6).tolist() == [1, 1, 1, 0, 0, 1]
+    assert REFERENCE_IDM["decel"] > 0 and MAX_BRAKING_IMPOSED == 2.0
+    # A right request is judged on the right lane's columns (empty: kept); keep stays keep.
+    assert safe_lane_requests(np.array([-1, 0, -1, 0, -1, 0]), cols, speed).tolist() == [-1, 0, -1, 0, -1, 0]
+
+
+def test_simulate_applies_the_heads_lane_changes_with_no_collision(stylebc, tmp_path):
+    """simulate with a lane-head model: the head's decisions are asked of SUMO and executed,
+    counted per style in run.json, 0 collisions; --no-lane-changes leaves them to LC2013."""
+    from driverstyle.sim.network import build_highway
+    from driverstyle.simulate import assignment_from_flags, simulate
+
+    cfg = build_highway(tmp_path / "hw", vehicles=90, length=3000.0, lanes=3, speed=30.0, duration=60.0, seed=0)
+    runs = {}
+    for head in (True, False):
+        runs[head] = simulate(cfg, stylebc, tmp_path / f"run_{head}", assignment=assignment_from_flags(share=1.0), record="none",
+                              lane_changes=head, progress=False)
+    on, off = runs[True], runs[False]
+    assert on["learned_lane_changes"] and not off["learned_lane_changes"]
+    asked = sum(r["requests"] for r in on["lane_changes_by_style"].values())
+    done = sum(r["changes"] for r in on["lane_changes_by_style"].values())
+    assert asked >= 1 and done >= 1, on["lane_changes_by_style"]
+    assert sum(r["requests"] for r in off["lane_changes_by_style"].values()) == 0
+    assert set(on["lane_changes_by_style"]) == {"aggressive", "keep_speed"}
+    assert on["collisions"] == 0 and on["teleports"] == 0

@@ -273,3 +273,44 @@ def test_a_simulate_grid_with_a_bad_assignment_is_refused_before_any_run(world, 
     grid.write_text(f'job = "simulate"\nmodel = "{world["model"]}"\nscenario = "{world["cfg"]}"\n[axes]\nassignment = ["a.toml"]\n')
     with pytest.raises(GridError, match="truck"):
         load_grid(grid)
+
+
+def test_network_neighbours_match_sumos_own_search(tmp_path):
+    """NetworkSim.neighbours (lanes' sorted lists, SUMO's getNeighbors only across edge ends)
+    against libsumo's getNeighbors for every vehicle on a 2-edge 3-lane road: the same vehicles,
+    gaps SUMO's distance + minGap, NaN beyond 200 m."""
+    import libsumo
+
+    from driverstyle.sim.network import NetworkSim, _sumocfg, run_tool, sumo_binary
+    from driverstyle.types import GAP_RANGE, neighbour_gap_column
+
+    (tmp_path / "n.nod.xml").write_text('<nodes><node id="a" x="0" y="0"/><node id="b" x="500" y="0"/><node id="c" x="1000" y="0"/></nodes>')
+    (tmp_path / "n.edg.xml").write_text('<edges><edge id="ab" from="a" to="b" numLanes="3" speed="30"/>'
+                                        '<edge id="bc" from="b" to="c" numLanes="3" speed="30"/></edges>')
+    run_tool([sumo_binary("netconvert"), "-n", str(tmp_path / "n.nod.xml"), "-e", str(tmp_path / "n.edg.xml"),
+              "-o", str(tmp_path / "n.net.xml"), "--no-turnarounds", "true"], "netconvert")
+    (tmp_path / "n.rou.xml").write_text('<routes><vType id="car" minGap="2.5" length="5"/><route id="r" edges="ab bc"/>'
+                                        '<flow id="f" type="car" route="r" begin="0" end="60" vehsPerHour="3600" departLane="random" departSpeed="max"/></routes>')
+    cfg = parse_sumocfg(_sumocfg(tmp_path / "n.sumocfg", net="n.net.xml", routes="n.rou.xml", step_length=0.1, end=60, outputs={}))
+    with NetworkSim(cfg, tmp_path, seed=0) as sim:
+        ids: list[str] = []
+        while sim.time < 45.0:
+            departed, arrived = sim.step()
+            for v in departed:
+                sim.subscribe(v, "car", odometer=False)
+            ids = [v for v in ids if v not in arrived] + departed
+            sim.read()
+        state = sim.state(ids, np.full(len(ids), 2.5))
+        mine = sim.neighbours(ids, state.row)
+        compared = across = 0
+        for side, right in (("left", 0), ("right", 1)):
+            for role, leaders in (("leader", 2), ("follower", 0)):
+                gaps = mine[neighbour_gap_column(side, role)]
+                for i, vid in enumerate(ids):
+                    hits = libsumo.vehicle.getNeighbors(vid, leaders | right)
+                    want = hits[0][1] + 2.5 if hits and hits[0][1] + 2.5 <= GAP_RANGE else np.nan
+                    assert (np.isnan(want) and np.isnan(gaps[i])) or abs(gaps[i] - want) < 1e-6, (vid, side, role, gaps[i], hits)
+                    compared += not np.isnan(want)
+                    if hits and libsumo.vehicle.getRoadID(vid) != libsumo.vehicle.getRoadID(hits[0][0]) and not np.isnan(want):
+                        across += 1
+    assert compared > 50 and across >= 1, (compared, across)

@@ -3,6 +3,7 @@ dozen rows per call without torch's module machinery."""
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -13,6 +14,19 @@ from driverstyle.learn.networks import bounded, idm_prior_accel
 
 if TYPE_CHECKING:
     from driverstyle.learn.model import StyleBCModel
+
+
+@contextmanager
+def one_thread():
+    """torch on one thread within the block (the count before is restored after): a forward over
+    a step's vehicles is far faster so, as several threads spin-wait for each other on every
+    matmul (measured 100x slower at 30 rows on a busy 2-core machine)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
 
 
 class MeanPolicy:
@@ -91,26 +105,19 @@ class MeanPolicy:
         all; None: the one given at construction), as in :meth:`StyleBCModel.act`."""
         obs = self.model.observations(features)
         index = self.driver_index if driver_index is None else driver_index
-        # One thread: with more, they spin-wait for each other on every matmul of a step
-        # (measured 100x slower at 30 rows on a busy 2-core machine).
-        threads = torch.get_num_threads()
-        torch.set_num_threads(1)
-        try:
-            with torch.inference_mode():
-                raw = torch.from_numpy(obs)
-                x = (raw - self.obs_mean) / self.obs_std
-                if self.style is None or index is None:
-                    accel = self._accel(self._run(self.target, x), raw, "target")
-                else:
-                    index = self.model.checked_index(index, len(obs))
-                    weights = self.weights[index]
-                    accel = None
-                    if (weights > 0).any():
-                        accel = self._accel(self._run(self.style, x, torch.from_numpy(self.style_bias[index]), self.head), raw, "style", index)
-                    if accel is None or not (weights == 1).all():
-                        target = self._accel(self._run(self.target, x), raw, "target")
-                        accel = target if accel is None else target + torch.from_numpy(weights) * (accel - target)
-                accel = accel.numpy().astype(np.float64)
-        finally:
-            torch.set_num_threads(threads)
+        with one_thread(), torch.inference_mode():
+            raw = torch.from_numpy(obs)
+            x = (raw - self.obs_mean) / self.obs_std
+            if self.style is None or index is None:
+                accel = self._accel(self._run(self.target, x), raw, "target")
+            else:
+                index = self.model.checked_index(index, len(obs))
+                weights = self.weights[index]
+                accel = None
+                if (weights > 0).any():
+                    accel = self._accel(self._run(self.style, x, torch.from_numpy(self.style_bias[index]), self.head), raw, "style", index)
+                if accel is None or not (weights == 1).all():
+                    target = self._accel(self._run(self.target, x), raw, "target")
+                    accel = target if accel is None else target + torch.from_numpy(weights) * (accel - target)
+            accel = accel.numpy().astype(np.float64)
         return self.model.cap(obs, accel)

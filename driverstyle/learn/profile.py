@@ -22,6 +22,7 @@ import torch
 from torch import nn
 
 from driverstyle.learn.finetune import FinetuneConfig, ReplayBatch, replay_loss, replay_row_errors, replay_windows, unroll
+from driverstyle.learn.inference import one_thread
 from driverstyle.learn.model import StyleBCModel, beta_nll
 from driverstyle.learn.observation import features_from_table
 from driverstyle.learn.train import driver_styles_of, driver_weights
@@ -201,27 +202,22 @@ def _optimise_rows(vectors: nn.Parameter, losses, *, steps: int, lr: float, clip
         best_loss[better] = loss.detach()[better]
         best[better] = vectors.detach()[better]
 
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(seed)
-            opt = torch.optim.Adam([vectors], lr=lr)
-            for step in range(steps):
-                opt.param_groups[0]["lr"] = lr * 0.5 * (1.0 + math.cos(math.pi * step / max(1, steps)))
-                loss = losses()
-                remember(loss)  # the rows' losses before this step's update
-                opt.zero_grad()
-                loss.sum().backward()
-                with torch.no_grad():
-                    norm = vectors.grad.norm(dim=1, keepdim=True)
-                    vectors.grad.mul_(torch.clamp(clip / (norm + 1e-6), max=1.0))  # clip_grad_norm_'s rule, per row
-                opt.step()
+    with one_thread(), torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        opt = torch.optim.Adam([vectors], lr=lr)
+        for step in range(steps):
+            opt.param_groups[0]["lr"] = lr * 0.5 * (1.0 + math.cos(math.pi * step / max(1, steps)))
+            loss = losses()
+            remember(loss)  # the rows' losses before this step's update
+            opt.zero_grad()
+            loss.sum().backward()
             with torch.no_grad():
-                remember(losses())
-                vectors.copy_(best)
-    finally:
-        torch.set_num_threads(threads)
+                norm = vectors.grad.norm(dim=1, keepdim=True)
+                vectors.grad.mul_(torch.clamp(clip / (norm + 1e-6), max=1.0))  # clip_grad_norm_'s rule, per row
+            opt.step()
+        with torch.no_grad():
+            remember(losses())
+            vectors.copy_(best)
 
 
 def _grown(model: StyleBCModel, table: pd.DataFrame, new: list[str], vectors: list[np.ndarray]) -> StyleBCModel:

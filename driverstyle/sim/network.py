@@ -46,7 +46,7 @@ from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
-from driverstyle.sim.sumo import _ensure_sumo_home, sumo_binary
+from driverstyle.sim.sumo import LANE_CHANGE_HOLD, LANE_CHANGE_MODE_LEARNED, _ensure_sumo_home, sumo_binary
 from driverstyle.types import DriverstyleError, ScenarioError, SimulationError
 
 #: Speed mode of a controlled vehicle (TraCI bits): 1 regard the safe speed (junctions, red
@@ -180,6 +180,11 @@ class StepState:
     #: envelope's car-following, stops, and the lane-change model's speed wishes, its own and
     #: those other vehicles asked of it) for controlled vehicles; NaN for the others.
     sumo_speed: np.ndarray | None = None
+    #: int, each vehicle's row in this step's read (−1: absent): what :meth:`NetworkSim.neighbours` takes.
+    row: np.ndarray | None = None
+    #: int, each vehicle's edge (an index into the network's edges; −1 absent): a lane index that
+    #: changes while the edge stays is a lane change.
+    edge: np.ndarray | None = None
 
 
 class NetworkSim:
@@ -240,6 +245,13 @@ class NetworkSim:
         self._lane_length = np.array([libsumo.lane.getLength(x) for x in lane_ids], dtype=float)
         self._lane_speed = np.array([libsumo.lane.getMaxSpeed(x) for x in lane_ids], dtype=float)
         self._lane_index = np.array([int(x.rsplit("_", 1)[1]) if x.rsplit("_", 1)[-1].isdigit() else 0 for x in lane_ids], dtype=np.int64)
+        edges = [x.rsplit("_", 1)[0] for x in lane_ids]
+        _, self._lane_edge = np.unique(edges, return_inverse=True)
+        self._lane_edge = self._lane_edge.astype(np.int64)
+        self._internal = np.array([x.startswith(":") for x in lane_ids], dtype=bool)  # inside a junction
+        self._beside: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # per vClass: each lane's left and right lane (−1: none)
+        # A vehicle's lane-sorted key for the neighbour search: lane code × span + position.
+        self._key_span = float(self._lane_length.max() + 1.0) if len(lane_ids) else 1.0
         # Events (departures, arrivals, collisions, teleports) and the clock: one subscription
         # of the simulation domain, read once per step.
         libsumo.simulation.subscribe([libsumo.VAR_DEPARTED_VEHICLES_IDS, libsumo.VAR_ARRIVED_VEHICLES_IDS,
@@ -296,8 +308,16 @@ class NetworkSim:
         if odometer:
             self._odometer.add(vid)
 
-    def take_control(self, vid: str, type_id: str) -> None:
-        """Hand a departed vehicle's car-following to the controller (see the module docstring)."""
+    def vehicle_class(self, type_id: str) -> str:
+        """A vType's vClass (``passenger``, ``truck``...), queried once per type."""
+        key = (type_id, "VehicleClass")
+        if key not in self._type_values:
+            self._type_values[key] = self._lib.vehicletype.getVehicleClass(type_id)
+        return self._type_values[key]
+
+    def take_control(self, vid: str, type_id: str, *, learned_lane_changes: bool = False) -> None:
+        """Hand a departed vehicle's car-following to the controller (see the module docstring);
+        with ``learned_lane_changes`` its discretionary lane changes too (:meth:`request_lane_changes`)."""
         lib = self._lib
         envelope = self._envelope_of_type.get(type_id)
         if envelope is None:
@@ -313,6 +333,18 @@ class NetworkSim:
         lib.vehicle.setSpeedMode(vid, self.speed_mode)
         # A vType copy does not carry lane-change parameters: set on the vehicle.
         lib.vehicle.setParameter(vid, "laneChangeModel.lcAssertive", f"{self.dt / LANE_CHANGE_HEADWAY:.6g}")
+        if learned_lane_changes:
+            lib.vehicle.setLaneChangeMode(vid, LANE_CHANGE_MODE_LEARNED)
+
+    def request_lane_changes(self, ids: list[str], directions: np.ndarray) -> None:
+        """Ask SUMO for the lane changes ``directions`` (+1 left, −1 right, 0 none; one per id) of
+        vehicles under :meth:`take_control` with ``learned_lane_changes``: each is executed
+        within :data:`~driverstyle.sim.sumo.LANE_CHANGE_HOLD` s where it causes no immediate
+        collision (the gaps it needs are the caller's to judge first:
+        :func:`~driverstyle.sim.mobil.safe_lane_requests`)."""
+        change = self._lib.vehicle.changeLaneRelative
+        for i in np.flatnonzero(directions).tolist():
+            change(ids[i], int(np.sign(directions[i])), LANE_CHANGE_HOLD)
 
     @property
     def collisions(self) -> int:
@@ -416,7 +448,93 @@ class NetworkSim:
             distance[which] = np.fromiter(map(self._get_distance, [ids[i] for i in which.tolist()]), float, len(which))
         return StepState(speed=speed, lane=np.where(present, self._lane_index[c], -1), distance=distance,
                          allowed_speed=np.where(present, self._lane_speed[c], np.nan),
-                         gap=gap, leader_speed=leader_speed, present=present, sumo_speed=own)
+                         gap=gap, leader_speed=leader_speed, present=present, sumo_speed=own,
+                         row=np.where(present, rows, -1), edge=np.where(present, self._lane_edge[c], -1))
+
+    def _lanes_beside(self, vclass: str) -> tuple[np.ndarray, np.ndarray]:
+        """Each lane's left and right neighbour on its edge that ``vclass`` may use (lane codes,
+        −1: none; none inside junctions, where SUMO changes no lanes), computed once per vClass."""
+        if vclass not in self._beside:
+            lane = self._lib.lane
+            code_of = dict(zip(self._lane_ids, self._lane_codes.tolist()))
+            def usable(lane_id: str) -> bool:
+                allowed = lane.getAllowed(lane_id)  # empty: every class not disallowed
+                return vclass in allowed if allowed else vclass not in lane.getDisallowed(lane_id)
+            sides = []
+            for step in (1, -1):
+                beside = np.full(len(self._lane_ids), -1, dtype=np.int64)
+                for c, lane_id in enumerate(self._lane_ids):
+                    if self._internal[c]:
+                        continue
+                    edge, index = lane_id.rsplit("_", 1)
+                    other = f"{edge}_{int(index) + step}" if index.isdigit() else None
+                    if other in code_of and usable(other):
+                        beside[c] = code_of[other]
+                sides.append(beside)
+            self._beside[vclass] = (sides[0], sides[1])
+        return self._beside[vclass]
+
+    def neighbours(self, ids: list[str], rows: np.ndarray, vclass: str = "passenger") -> dict[str, np.ndarray]:
+        """The lane-change columns (:data:`~driverstyle.types.LANE_CHANGE_COLUMNS`' lane-exists
+        and neighbour columns, with :mod:`driverstyle.lanes`' conventions: gaps bumper to bumper
+        in m, relative speeds in m/s, NaN where absent or beyond GAP_RANGE) of the vehicles
+        ``ids`` at this step's read ``rows`` (:attr:`StepState.row`; −1 absent). A lane exists
+        where the edge has one beside the vehicle's that ``vclass`` may use. Neighbours on the
+        same edge come from the lanes' sorted lists; beyond the edge's ends (a vehicle near the
+        end without a leader there, or near the start without a follower) from SUMO's own
+        search (``getNeighbors``), for those few vehicles only."""
+        from driverstyle.types import GAP_RANGE, LANE_SIDES, lane_exists_column, neighbour_gap_column, neighbour_speed_column
+
+        n = len(rows)
+        out: dict[str, np.ndarray] = {}
+        if not len(self._code_all):  # nobody on a lane this step
+            for side in LANE_SIDES:
+                out[lane_exists_column(side)] = np.zeros(n, dtype=bool)
+                for role in ("leader", "follower"):
+                    out[neighbour_gap_column(side, role)] = np.full(n, np.nan)
+                    out[neighbour_speed_column(side, role)] = np.full(n, np.nan)
+            return out
+        present = rows >= 0
+        r = np.where(present, rows, 0)
+        code = np.where(present, self._code_all[r], -1)
+        pos, speed, length = self._pos_all[r], self._speed_all[r], self._length_all[r]
+        lane_length = self._lane_length[np.maximum(code, 0)]
+        key = self._code_all * self._key_span + self._pos_all  # ascending: lanes in order, each upstream first
+        last = len(key) - 1
+        for side, side_code in zip(LANE_SIDES, self._lanes_beside(vclass)):
+            other = np.where(code >= 0, side_code[np.maximum(code, 0)], -1)
+            exists = other >= 0
+            out[lane_exists_column(side)] = exists
+            ahead = np.searchsorted(key, other * self._key_span + pos, side="left")  # the first at or ahead
+            found = {"leader": exists & (ahead <= last) & (self._code_all[np.minimum(ahead, last)] == other),
+                     "follower": exists & (ahead >= 1) & (self._code_all[np.maximum(ahead - 1, 0)] == other)}
+            j = {"leader": np.where(found["leader"], ahead, 0), "follower": np.where(found["follower"], ahead - 1, 0)}
+            gaps = {"leader": np.where(found["leader"], self._pos_all[j["leader"]] - self._length_all[j["leader"]] - pos, np.nan),
+                    "follower": np.where(found["follower"], pos - length - self._pos_all[j["follower"]], np.nan)}
+            rel = {role: np.where(found[role], self._speed_all[j[role]] - speed, np.nan) for role in found}
+            # Beyond the edge's ends, SUMO's own search (mode bit 0: right, bit 1: leaders), for
+            # the few vehicles near an end without that neighbour on the edge.
+            beyond = {"leader": exists & ~found["leader"] & (lane_length - pos < GAP_RANGE),
+                      "follower": exists & ~found["follower"] & (pos - length < GAP_RANGE)}
+            for role, mode in (("leader", 2), ("follower", 0)):
+                for i in np.flatnonzero(beyond[role]).tolist():
+                    hits = self._lib.vehicle.getNeighbors(ids[i], mode | (1 if side == "right" else 0))
+                    k = self._row_of.get(hits[0][0], -1) if hits else -1
+                    if k >= 0:
+                        # SUMO's distance leaves out the minGap of the one behind (as getLeader's does).
+                        gaps[role][i] = hits[0][1] + self._min_gap(ids[i] if role == "leader" else hits[0][0])
+                        rel[role][i] = self._speed_all[k] - speed[i]
+            for role in ("leader", "follower"):
+                with np.errstate(invalid="ignore"):
+                    far = ~(gaps[role] <= GAP_RANGE)
+                gaps[role][far] = np.nan
+                rel[role][far] = np.nan
+                out[neighbour_gap_column(side, role)] = gaps[role]
+                out[neighbour_speed_column(side, role)] = rel[role]
+        return out
+
+    def _min_gap(self, vid: str) -> float:
+        return self.type_value(self._lib.vehicle.getTypeID(vid), "MinGap")
 
     def command(self, ids: list[str], speed: np.ndarray) -> None:
         """Set the controlled vehicles' speeds for the next step (m/s)."""
@@ -548,7 +666,7 @@ def build_city_grid(folder: str | os.PathLike, *, blocks: int = 3, block_length:
 def build_highway(folder: str | os.PathLike, *, vehicles: int, length: float = 10_000.0, lanes: int = 3, speed: float = 33.33,
                   depart_speed: float = 20.0, duration: float = 60.0, seed: int = 0, step_length: float = 0.1) -> Path:
     """A straight highway (``netconvert``) with ``vehicles`` cars of vType ``car`` (SUMO's IDM)
-    spread along it at t = 0, and an inflow at its start that replaces those that leave, so about
+    spread along it at t = 0 (staggered across the lanes), and an inflow at its start that replaces those that leave, so about
     ``vehicles`` are on the road for ``duration`` s. Returns the ``.sumocfg``."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
@@ -563,7 +681,9 @@ def build_highway(folder: str | os.PathLike, *, vehicles: int, length: float = 1
     placed = []
     for k in range(vehicles):
         lane, slot = k % lanes, k // lanes
-        pos = length - 50.0 - slot * spacing - rng.uniform(0.0, 0.2 * spacing)
+        # Staggered across lanes (a lane's cars sit between the next lane's), not side by side:
+        # cars that start abreast at one speed keep each other's lanes blocked for minutes.
+        pos = length - 50.0 - (slot + lane / lanes) * spacing - rng.uniform(0.0, 0.2 * spacing / lanes)
         placed.append((pos, lane))
     for k, (pos, lane) in enumerate(placed):
         lines.append(f'    <vehicle id="v{k}" type="car" route="r" depart="0" departPos="{pos:.2f}" departLane="{lane}" departSpeed="max"/>\n')

@@ -38,9 +38,11 @@ LANE_CHANGE_MODE_TRACI_ONLY = 0b01_00_00_00_00
 # A controlled vehicle with learned lane-change decisions: SUMO's strategic changes (bits 0-1 =
 # 01, to follow its route, where they do not conflict with a request), none for speed gain,
 # cooperation or keeping right (the learned decisions are those), and a requested change only
-# when it respects the gaps the target lane's leader and follower need (bits 8-9 = 11, LC2013's
-# safety check; the speed stays the controller's): a learned decision is never an unsafe one.
-LANE_CHANGE_MODE_LEARNED = 0b11_00_00_00_01
+# where it causes no immediate collision (bits 8-9 = 01). The gaps a request needs are judged
+# before it is made, by MOBIL's safety criterion (driverstyle.sim.mobil.safe_lane_requests), the
+# one the experts obeyed: LC2013's own gap check (bits 8-9 = 11) asks gaps scaled by 1/lcAssertive
+# and refused 97 % of the learned requests in simulate (6 of 214 executed on a free 3-lane highway).
+LANE_CHANGE_MODE_LEARNED = 0b01_00_00_00_01
 # Speed mode 0: none of SUMO's checks (safe speed, max accel/decel) override setSpeed, so a
 # controlled vehicle's collisions are its controller's own.
 SPEED_MODE_RAW = 0
@@ -417,8 +419,9 @@ class SumoSim(Simulator):
 
     def request_lane_changes(self, directions: np.ndarray) -> None:
         """Learned lane-change decisions of the controlled tracked vehicles (+1 left, −1 right, 0
-        none), as TraCI requests under :data:`LANE_CHANGE_MODE_LEARNED`: SUMO executes one when
-        the target lane's gaps are safe, within :data:`LANE_CHANGE_HOLD` s, and never otherwise."""
+        none), as TraCI requests under :data:`LANE_CHANGE_MODE_LEARNED`: SUMO executes one within
+        :data:`LANE_CHANGE_HOLD` s where it causes no immediate collision (the gaps it needs are
+        judged before, by :func:`~driverstyle.sim.mobil.safe_lane_requests`)."""
         import libsumo
 
         if not self._controlled:
