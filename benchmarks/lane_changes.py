@@ -163,8 +163,7 @@ def _simulate_mixed(model, args, figures: dict) -> list[str]:
                             record="none", lane_changes=head, progress=False)
             runs["head" if head else "lc2013"] = info
             if not args.json:
-                print(f"
-simulate, mixed styles, {args.simulate_vehicles} cars on a 10 km 3-lane highway for {args.simulate_duration:g} s, "
+                print(f"\nsimulate, mixed styles, {args.simulate_vehicles} cars on a 10 km 3-lane highway for {args.simulate_duration:g} s, "
                       f"lane changes by {'the head' if head else 'LC2013'} ({time.perf_counter() - start:.0f} s): "
                       f"{info['collisions']} collisions, {info['teleports']} teleports, {info['emergency_braking_warnings']} emergency braking")
                 print(f"{'style':<14}{'km':>8}{'changes':>9}{'asked':>7}{'per km':>8}")
