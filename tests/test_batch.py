@@ -236,6 +236,7 @@ def test_the_shipped_example_grid_loads():
 
 
 @pytest.mark.slow
+@pytest.mark.ray
 def test_ray_backend_on_a_local_instance_gives_the_local_tables(tmp_path, monkeypatch):
     import ray  # noqa: F401 - the README's test command installs the ray extra: no skip without it
 
@@ -260,6 +261,7 @@ def test_ray_backend_on_a_local_instance_gives_the_local_tables(tmp_path, monkey
 
 
 @pytest.mark.slow
+@pytest.mark.ray
 def test_ray_timeout_counts_from_a_runs_start_not_its_submission(tmp_path, monkeypatch):
     """Three 1.5-s runs on one Ray CPU wait in Ray's queue; a 3-s timeout must not kill them,
     and still kills a run that overruns it once started."""

@@ -46,13 +46,14 @@ def stretch(driver: str, seconds: float, *, lead: float = 25.0, gap0: float = 30
 
 
 @pytest.fixture(scope="module")
-def ray_instance():
+def ray_instance(ray_exclusive):
     import ray  # the README's test command installs the ray extra
 
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
-    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])  # the test's own tasks go by value
-    yield "local"
-    ray.shutdown()
+    with ray_exclusive():  # one local Ray instance on the machine at a time (tests/conftest.py)
+        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
+        ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])  # the test's own tasks go by value
+        yield "local"
+        ray.shutdown()
 
 
 def _die_once(marks: str, key: int) -> int:

@@ -254,6 +254,7 @@ def test_without_sumo_safety_the_speeds_are_the_policys(world, tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.ray
 def test_batch_simulate_job_on_ray(world, tmp_path):
     import ray  # noqa: F401 - the README's test command installs the ray extra: no skip
     from driverstyle.batch import run_batch
