@@ -373,8 +373,8 @@ def _cmd_crosscheck(args) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise DriverstyleError(f"{out}: exists and is not a folder")
-    results, rows = crosscheck(load(args.model), driver=args.driver, style=args.style, episodes=args.episodes,
-                               duration=args.duration, seed=args.seed, progress=not args.quiet)
+    results, rows = crosscheck(load(args.model), driver=args.driver, style=args.style, scenario=args.scenario,
+                               episodes=args.episodes, duration=args.duration, seed=args.seed, progress=not args.quiet)
     path = write_crosscheck(results, rows, out)
     print(format_crosscheck(results))
     print(f"wrote {path}")
@@ -592,7 +592,9 @@ def build_parser() -> argparse.ArgumentParser:
     who = p.add_mutually_exclusive_group()
     who.add_argument("--driver", help="one driver id (default: every driver)")
     who.add_argument("--style", help="every driver of this style")
-    p.add_argument("--episodes", type=_in(COUNT), default=5, help="free car_following episodes per driver and simulator")
+    p.add_argument("--scenario", default="car_following",
+                   help="scenario of the free episodes, built-in name or folder (lane_changing: the learned lane changes too)")
+    p.add_argument("--episodes", type=_in(COUNT), default=5, help="free episodes per driver and simulator")
     p.add_argument("--duration", type=_in(POSITIVE), default=20.0, help="free episode length, s")
     p.add_argument("--seed", type=_in(SEED), default=2, help="seed of the episodes and the replayed leader")
     p.add_argument("--out", required=True, help="output folder (crosscheck.json, episodes.parquet)")

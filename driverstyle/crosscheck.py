@@ -2,8 +2,16 @@
 
 For each driver: (a) leader replay, the same scripted leader in both simulators, the follower
 being the learned policy with that driver's embedding and, where the model knows them, the
-driver's true IDM parameters (the expert); (b) free ``car_following`` episodes in both
-simulators from the same seeded initial conditions.
+driver's true IDM parameters (the expert); (b) free episodes of the scenario (default
+``car_following``) in both simulators from the same seeded initial conditions, each episode's
+controller :func:`~driverstyle.drive.episode_controller` (drive's, the same draws everywhere).
+
+Learned lane changes: in a scenario whose ego changes lanes (``lane_changing``), a model with
+the lane-change head changes lanes in every simulator: in SUMO through ``changeLaneRelative``
+under LC2013's safe-gap check, in highway-env through its LANE_LEFT / LANE_RIGHT meta-actions
+(the target lane its steering controller follows) under the same safe-gap rule,
+:func:`~driverstyle.sim.highway.lane_change_is_safe`. The free episodes' lane-change rates are
+compared per driver (``lane_changes`` in crosscheck.json).
 
 highway-env runs in two modes (``driverstyle/sim/highway.py``):
 
@@ -17,7 +25,12 @@ highway-env runs in two modes (``driverstyle/sim/highway.py``):
 Writes ``DIR/crosscheck.json``: one object per driver, the matched figures under the keys of
 docs/ARCHITECTURE.md (``sumo``, ``highway_env``, ``replay_gap_rmse``, ``expert_replay_gap_rmse``)
 and the native ones under ``native`` (``highway_env``, ``replay_gap_rmse``,
-``expert_replay_gap_rmse``, ``simulation_hz``, ``clipped_commands``, ``floored_commands``).
+``expert_replay_gap_rmse``, ``simulation_hz``, ``clipped_commands``, ``floored_commands``);
+in a scenario whose ego changes lanes also ``lane_changes``: ``sumo``, ``highway_env`` (matched)
+and ``native``, each ``per_km``, ``lane_changes``, ``left``, ``right``, ``km``, ``lead_gap``,
+``lag_gap`` (median accepted, m, or null), ``right_lane_share``, and for the two highway-env
+modes ``lane_change_requests``, ``learned_lane_changes`` (executed) and ``refused_lane_changes``
+(never safe within the 1-s hold).
 """
 
 from __future__ import annotations
@@ -29,7 +42,8 @@ import numpy as np
 import pandas as pd
 from tqdm.auto import tqdm
 
-from driverstyle.drive import PolicyController, seed_index, checked_scenario, choose_drivers, rollout_episodes
+from driverstyle.drive import PolicyController, seed_index, checked_scenario, choose_drivers, episode_controller, rollout_episodes
+from driverstyle.lanes import lane_change_stats
 from driverstyle.metrics import group_stats
 from driverstyle.scenario import DEFAULT_SCENARIO, load_scenario
 from driverstyle.sim.base import run_episode
@@ -108,17 +122,23 @@ def crosscheck(
     for driver_id in drivers:
         index = model.lookup([driver_id])
         rows_by_sim, native = {}, {"clipped_commands": 0, "floored_commands": 0}
+        requests = {}  # simulator → the learned lane-change requests' fate (highway-env's adapters count it)
         for sim_class in SIMULATORS:
             with sim_class(sc) as sim:
                 parts = []
+                counts = dict.fromkeys(LANE_REQUEST_COUNTS, 0)
                 for _, k, ep_seed, _, spec in rollout_episodes(model, [driver_id], sc, episodes=episodes, duration=duration, seed=seed):
-                    rows = run_episode(sim, spec, controller=PolicyController(model, index))
+                    # drive's controller for the episode: the same lane-change draws in every simulator.
+                    rows = run_episode(sim, spec, controller=episode_controller(model, index, ep_seed))
                     parts.append(rows.assign(driver_id=driver_id, episode_id=f"{driver_id}/ep{k:03d}/{sim.name}", source=sim.name,
                                              style=model.driver_styles.get(driver_id) or ""))
+                    for key in counts:
+                        counts[key] += getattr(sim, key, 0)
                     if isinstance(sim, NativeHighwaySim):
                         native["clipped_commands"] += sim.clipped_commands
                         native["floored_commands"] += sim.floored_commands
                         native["simulation_hz"] = sim.simulation_hz
+                requests[sim.name] = counts
                 rows_by_sim[sim.name] = pd.concat(parts, ignore_index=True).drop(columns="vehicle")
         frames += list(rows_by_sim.values())
 
@@ -131,6 +151,12 @@ def crosscheck(
         expert = _replay_gap_rmse(replay_sc, spec, lambda: None) if truth else dict.fromkeys((HighwaySim.name, NativeHighwaySim.name))
         stats = {name: group_stats(rows, by="driver")[0] for name, rows in rows_by_sim.items()}
         native_name, matched_name = NativeHighwaySim.name, HighwaySim.name
+        lane_changes = {}
+        if sc.ego_lane_changes:
+            lane_changes = {"lane_changes": {
+                key: {**_lane_figures(rows_by_sim[name]), **({} if name == SumoSim.name else requests[name])}
+                for key, name in (("sumo", SumoSim.name), ("highway_env", matched_name), ("native", native_name))
+            }}
         results.append({
             "driver_id": driver_id,
             "style": model.driver_styles.get(driver_id),
@@ -144,10 +170,59 @@ def crosscheck(
                 "expert_replay_gap_rmse": expert[native_name],
                 **native,
             },
+            **lane_changes,
         })
         bar.update()
     bar.close()
     return results, pd.concat(frames, ignore_index=True)
+
+
+#: The highway-env adapters' counts of learned lane-change requests in an episode
+#: (:meth:`~driverstyle.sim.highway.HighwaySim.request_lane_changes`), summed per driver.
+LANE_REQUEST_COUNTS = ("lane_change_requests", "learned_lane_changes", "refused_lane_changes")
+
+
+def _lane_figures(rows: pd.DataFrame) -> dict:
+    """One driver's lane-change figures in one simulator (:func:`driverstyle.lanes.lane_change_stats`
+    over its free episodes): ``per_km``, ``lane_changes``, ``left``, ``right``, ``km``,
+    ``lead_gap``/``lag_gap`` (median accepted, m; None where no change had one) and
+    ``right_lane_share``."""
+    (stats,) = lane_change_stats(rows, by="driver_id")
+    keys = ("per_km", "lane_changes", "left", "right", "km", "lead_gap", "lag_gap", "right_lane_share")
+    return {k: (None if isinstance(stats[k], float) and not np.isfinite(stats[k]) else stats[k]) for k in keys}
+
+
+def lane_change_order(results: list[dict], simulator: str) -> list[str]:
+    """Styles sorted by their drivers' mean lane changes per km in ``simulator`` ("sumo",
+    "highway_env" or "native"), fewest first; [] without lane-change figures."""
+    by_style: dict[str, list[float]] = {}
+    for r in results:
+        figures = r.get("lane_changes", {}).get(simulator)
+        if r["style"] and figures and figures["per_km"] is not None:
+            by_style.setdefault(r["style"], []).append(figures["per_km"])
+    return sorted(by_style, key=lambda s: float(np.mean(by_style[s])))
+
+
+def _format_lane_changes(results: list[dict]) -> list[str]:
+    def rel(a, b):
+        return "—" if a is None or b is None or a == 0 else f"{(b - a) / a:+.0%}"
+
+    def rate(f):
+        return "—" if f["per_km"] is None else f"{f['per_km']:.2f} ({f['lane_changes']})"
+
+    lines = ["lane changes per km (count) in the free episodes, the learned decisions applied: SUMO under LC2013's "
+             "safe-gap check, highway-env by its LANE_LEFT/LANE_RIGHT meta-actions under the same rule "
+             "(driverstyle.sim.highway.lane_change_is_safe)",
+             f"{'driver':<18} {'SUMO':>12} {'native':>12} {'Δ':>6} {'matched':>12} {'Δ':>6} {'refused native/matched':>23}"]
+    for r in results:
+        lc = r["lane_changes"]
+        s, n, m = lc["sumo"], lc["native"], lc["highway_env"]
+        lines.append(f"{r['driver_id']:<18} {rate(s):>12} {rate(n):>12} {rel(s['per_km'], n['per_km']):>6} "
+                     f"{rate(m):>12} {rel(s['per_km'], m['per_km']):>6} {n['refused_lane_changes']:>11}/{m['refused_lane_changes']:<11}")
+    lines.append(f"style order by lane changes per km: SUMO {' < '.join(lane_change_order(results, 'sumo'))}; "
+                 f"highway-env native {' < '.join(lane_change_order(results, 'native'))}; "
+                 f"matched {' < '.join(lane_change_order(results, 'highway_env'))}")
+    return lines
 
 
 def _view(result: dict, mode: str) -> dict:
@@ -207,6 +282,7 @@ def format_crosscheck(results: list[dict]) -> str:
         "",
         "control: highway-env matched to SUMO (SUMO's IDM, update order and neighbour rule swapped in; agreement by construction)",
         *_format_mode(results, "matched"),
+        *([""] + _format_lane_changes(results) if results and "lane_changes" in results[0] else []),
     ])
 
 

@@ -92,6 +92,14 @@ class PolicyController:
             torch.set_num_threads(threads)
 
 
+def episode_controller(model, driver_index: np.ndarray, ep_seed: int, *, sample: bool = False) -> PolicyController:
+    """The controller of one rollout with episode seed ``ep_seed``: its action draws (with
+    ``sample``) and its lane-change draws each from a stream of that seed, so the same episode
+    draws the same in every simulator (``drive``, ``crosscheck``)."""
+    return PolicyController(model, driver_index, sample=sample, rng=np.random.default_rng([ep_seed, 1]),
+                            lane_rng=np.random.default_rng([ep_seed, 2]))
+
+
 def choose_drivers(model, *, driver: str | None = None, style: str | None = None, all_drivers: bool = False) -> list[str]:
     """The driver ids to drive: one driver, a style's drivers, or all."""
     if sum(x is not None and x is not False for x in (driver, style, all_drivers or None)) != 1:
@@ -209,8 +217,7 @@ def drive(
             d_pos = drivers.index(driver_id)
             ids = [drivers[(d_pos + j) % len(drivers)] for j in range(len(tracked))]
             index = model.lookup(ids)
-            controller = PolicyController(model, index, sample=sample, rng=np.random.default_rng([ep_seed, 1]),
-                                          lane_rng=np.random.default_rng([ep_seed, 2]))
+            controller = episode_controller(model, index, ep_seed, sample=sample)
             rows = run_episode(sim, spec, tracked=tracked, controller=controller)
             collisions += int(rows.groupby("vehicle")["collision"].any().sum())
             frames.append(_label(rows, dict(zip(tracked, ids)), model, k, sc, ep_seed).drop(columns="vehicle"))

@@ -38,11 +38,20 @@ def idm_accel(
     gap = np.asarray(gap, dtype=float)
     free = accel * (1.0 - np.power(speed / np.maximum(NUMERICAL_EPS, desired_speed), delta))
     has_leader = np.isfinite(gap)
-    dv = speed - np.where(has_leader, leader_speed, speed)
-    s_star = min_gap + np.maximum(0.0, speed * tau + speed * dv / (2.0 * np.sqrt(accel * decel)))
+    s_star = idm_desired_gap(speed, np.where(has_leader, leader_speed, speed), accel=accel, decel=decel, tau=tau, min_gap=min_gap)
     safe_gap = np.maximum(NUMERICAL_EPS, np.where(has_leader, gap, 1.0))
     interaction = np.where(has_leader, (s_star / safe_gap) ** 2, 0.0)
     return free - accel * interaction
+
+
+def idm_desired_gap(speed, leader_speed, *, accel, decel, tau, min_gap) -> np.ndarray:
+    """IDM's desired gap s* (m, bumper to bumper) of a vehicle at ``speed`` behind one at
+    ``leader_speed`` (m/s), in SUMO's form: s0 + max(0, v·T + v·Δv / (2·√(a·b))). It is also
+    SUMO's safe gap for a lane change next to an IDM vehicle (``MSCFModel_IDM::getSecureGap``
+    plus the minGap LC2013 keeps). Arguments broadcast."""
+    speed = np.asarray(speed, dtype=float)
+    dv = speed - np.asarray(leader_speed, dtype=float)
+    return min_gap + np.maximum(0.0, speed * tau + speed * dv / (2.0 * np.sqrt(accel * decel)))
 
 
 def idm_step(speed: np.ndarray, acc: np.ndarray, dt: float) -> np.ndarray:

@@ -91,6 +91,25 @@ def neighbour_features(
     return out
 
 
+def road_neighbour_features(
+    *, lane: np.ndarray, position: np.ndarray, length: np.ndarray, speed: np.ndarray, rows: np.ndarray,
+    lanes: int, on_road: np.ndarray | None = None,
+) -> dict[str, np.ndarray]:
+    """:func:`neighbour_features` of the vehicles ``rows`` on one straight road of ``lanes``
+    parallel lanes (0 = rightmost, the table's numbering) at one instant: a side's lane exists
+    where its index is within the road's lanes (and the ego is on the road, ``on_road``, one bool
+    per row; default all). ``lane``, ``position`` (m, front bumper), ``length`` (m) and ``speed``
+    (m/s): every vehicle on the road. What the SUMO and highway-env adapters report."""
+    lane = np.asarray(lane, dtype=np.int64)
+    rows = np.asarray(rows, dtype=np.int64)
+    on_road = np.ones(len(rows), dtype=bool) if on_road is None else np.asarray(on_road, dtype=bool)
+    own = lane[rows]
+    return neighbour_features(
+        group=np.zeros(len(lane), dtype=np.int64), lane=lane, position=position, length=length, speed=speed, rows=rows,
+        left_exists=on_road & (own + 1 < lanes), right_exists=on_road & (own - 1 >= 0),
+    )
+
+
 def lane_change_direction(lane_now: np.ndarray, lane_next: np.ndarray, *, left_step: int = 1) -> np.ndarray:
     """The ``lane_change`` value (−1 right, 0 none, +1 left, int64) of a step from ``lane_now``
     to ``lane_next``; ``left_step`` as in :func:`neighbour_features`. A jump over several lanes

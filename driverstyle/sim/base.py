@@ -17,6 +17,9 @@ import pandas as pd
 from driverstyle.scenario import EpisodeSpec
 from driverstyle.types import GAP_RANGE, LANE_CHANGE_COLUMN, SimulationError
 
+#: s a requested lane change is held: SUMO (``changeLane``, ``changeLaneRelative``) and the
+#: highway-env adapters execute it at the first step within this time where it is safe.
+LANE_CHANGE_HOLD = 1.0
 _LANE_KEY = 1e7  # m; longer than any road, so (lane, position) sorts as one number
 
 

@@ -92,10 +92,11 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from driverstyle.idm import idm_accel, sumo_idm_next_speed
+from driverstyle.idm import idm_accel, idm_desired_gap, sumo_idm_next_speed
+from driverstyle.lanes import road_neighbour_features
 from driverstyle.scenario import EpisodeSpec, MobilParams, Scenario, VehicleSpec
-from driverstyle.sim.base import FollowerState, Simulator
-from driverstyle.types import GAP_RANGE, DriverstyleError, SimulationError
+from driverstyle.sim.base import LANE_CHANGE_HOLD, FollowerState, Simulator
+from driverstyle.types import GAP_RANGE, DriverstyleError, IDMParams, SimulationError
 
 #: Acceleration range (m/s²) of the ego's ``ContinuousAction``: SUMO's emergency deceleration to
 #: above any IDM maximum acceleration of the built-in styles.
@@ -105,6 +106,37 @@ LANE_MARGIN = 1.0  # m beyond half a lane width where highway-env's neighbour se
 _IDM_FIELDS = ("accel", "decel", "tau", "min_gap", "desired_speed", "delta")
 _MOBIL_PHASE_KEY = 0x4D4F42  # SumoSim's stream key for the MOBIL decision phases
 _NODES = ("0", "1")  # highway-env's node names of a straight road
+
+
+#: highway-env's meta-actions (DiscreteMetaAction's labels) for a learned decision: +1 left, −1 right.
+META_ACTIONS = {1: "LANE_LEFT", -1: "LANE_RIGHT"}
+
+
+def lane_change_is_safe(*, speed: float, idm: IDMParams, lead: tuple[float, float] | None,
+                        lag: tuple[float, float, IDMParams] | None) -> bool:
+    """The safety rule of a learned lane change in highway-env (whose ``MDPVehicle`` has none),
+    the one place it is decided: SUMO's own check for the same request (LC2013's safe gaps under
+    :data:`~driverstyle.sim.sumo.LANE_CHANGE_MODE_LEARNED`, for IDM vehicles). The change is
+    safe when the gap to the target lane's new leader is at least the changer's IDM desired gap
+    behind it, and the gap to its new follower at least that follower's desired gap behind the
+    changer (:func:`~driverstyle.idm.idm_desired_gap`: s0 + max(0, v·T + v·Δv/(2√(ab))), each
+    vehicle with its own parameters). So the new follower need not brake harder than about its
+    IDM ``a`` (at s = s* the IDM's interaction term is a), nor the changer; a vehicle alongside
+    (a negative gap) always blocks.
+
+    ``speed`` (m/s) and ``idm``: the changer's; ``lead``: (gap m bumper to bumper, speed m/s)
+    of the new leader, ``lag``: (gap m, speed m/s, IDM parameters) of the new follower; None
+    where the target lane has no such vehicle (at any distance).
+    """
+    if lead is not None:
+        gap, lead_speed = lead
+        if gap < idm_desired_gap(speed, lead_speed, accel=idm.accel, decel=idm.decel, tau=idm.tau, min_gap=idm.min_gap):
+            return False
+    if lag is not None:
+        gap, lag_speed, p = lag
+        if gap < idm_desired_gap(lag_speed, speed, accel=p.accel, decel=p.decel, tau=p.tau, min_gap=p.min_gap):
+            return False
+    return True
 
 
 def _frequency(dt: float) -> int:
@@ -122,7 +154,17 @@ def _highway() -> SimpleNamespace:
     from highway_env.road.lane import AbstractLane
     from highway_env.road.road import Road, RoadNetwork
     from highway_env.vehicle.behavior import IDMVehicle
+    from highway_env.vehicle.controller import ControlledVehicle
     from highway_env.vehicle.kinematics import Vehicle
+
+    def lane_keeping_steering(vehicle) -> float:
+        """ControlledVehicle's steering (rad, clipped as its act clips it) towards the centre line
+        of ``vehicle.target_lane_index``; exactly 0 on that line at heading 0."""
+        if (vehicle.lane_index == vehicle.target_lane_index and vehicle.heading == 0.0
+                and vehicle.position[1] == vehicle.target_lane_index[2] * LANE_WIDTH):
+            return 0.0
+        return float(np.clip(vehicle.steering_control(vehicle.target_lane_index),
+                             -vehicle.MAX_STEERING_ANGLE, vehicle.MAX_STEERING_ANGLE))
 
     class SpecRoad(Road):
         """highway-env's road of straight parallel lanes (lane k along y = k·W from x = 0), whose
@@ -293,11 +335,9 @@ def _highway() -> SimpleNamespace:
                     front, _ = road.neighbour_vehicles(self, self.target_lane_index)
                     alt = road.next_speed(self.slot, -1 if front is None else front.slot)
                     self.next_speed = min(self.next_speed, alt)
-            steering = 0.0
-            if self.mode == "idm" and (self.lane_index != self.target_lane_index or self.heading != 0.0
-                                       or self.position[1] != self.target_lane_index[2] * LANE_WIDTH):
-                steering = float(np.clip(self.steering_control(self.target_lane_index),
-                                         -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE))
+            # A commanded vehicle steers too once a learned lane change (a meta-action) moved its
+            # target lane; on its lane's centre line at heading 0 nobody steers.
+            steering = lane_keeping_steering(self) if self.mode in ("idm", "command") else 0.0
             self.action = {"steering": steering, "acceleration": (self.next_speed - self.speed) / road.dt}
 
         def step(self, dt: float) -> None:
@@ -356,6 +396,25 @@ def _highway() -> SimpleNamespace:
             if self.target_lane_index not in (before, self.lane_index):
                 self.lane_changes_started += 1
 
+    class NativeEgo(ControlledVehicle):
+        """The commanded vehicle of a scenario whose ego changes lanes, in native mode:
+        ContinuousAction's longitudinal command (held over the sub-steps, as the kinematic
+        ``Vehicle`` holds it) and ControlledVehicle's lateral controller, which follows
+        ``target_lane_index`` as ``MDPVehicle`` does; a learned lane change sets that index through
+        the LANE_LEFT / LANE_RIGHT meta-action (:meth:`HighwaySim.request_lane_changes`).
+        ``target_speed`` is the driver's v0, what highway-env's MOBIL predicts it with."""
+
+        def __init__(self, road, spec: VehicleSpec, *, hw_lane: int) -> None:
+            self.LENGTH = spec.length
+            super().__init__(road, (spec.position - spec.length / 2, hw_lane * LANE_WIDTH), heading=0.0, speed=spec.speed,
+                             target_speed=spec.idm.desired_speed)
+            self.command = 0.0  # m/s², the last longitudinal command
+
+        def act(self, action: dict | str | None = None) -> None:
+            if action:
+                self.command = float(action["acceleration"])
+            Vehicle.act(self, {"steering": lane_keeping_steering(self), "acceleration": self.command})
+
     class NativeVehicle(Vehicle):
         """highway-env's kinematic ``Vehicle`` (ContinuousAction's vehicle class) with the spec's
         length, position and speed; driven by the actions :class:`NativeHighwaySim` gives it."""
@@ -365,7 +424,8 @@ def _highway() -> SimpleNamespace:
             super().__init__(road, (spec.position - spec.length / 2, hw_lane * LANE_WIDTH), heading=0.0, speed=spec.speed)
 
     return SimpleNamespace(Env=SpecEnv, Road=SpecRoad, Vehicle=SpecVehicle, RoadNetwork=RoadNetwork, NativeRoad=Road,
-                           NativeIDMVehicle=NativeIDMVehicle, NativeVehicle=NativeVehicle,
+                           NativeIDMVehicle=NativeIDMVehicle, NativeVehicle=NativeVehicle, NativeEgo=NativeEgo,
+                           ControlledVehicle=ControlledVehicle,
                            default_hz=HighwayEnv.default_config()["simulation_frequency"])
 
 
@@ -431,6 +491,10 @@ class HighwaySim(Simulator):
                 raise SimulationError(f"vehicle {v.vehicle_id!r} in lane {v.lane}: the road has lanes 0..{self.scenario.lanes - 1}")
         self._controlled = controlled
         self.clipped_commands = 0
+        self._requests: dict[int, tuple[int, float]] = {}  # tracked vehicle → (direction, held until t s)
+        self.lane_change_requests = 0  # learned lane changes requested in the current episode
+        self.learned_lane_changes = 0  # ... executed (the meta-action given)
+        self.refused_lane_changes = 0  # ... never safe within LANE_CHANGE_HOLD s, dropped
         self._env.scene = functools.partial(self._build, spec)
         self._env.reset(seed=int(spec.seed) % 2**31, options={"config": self._config(len(self._tracked))})
         self._vehicles = self._env.controlled_vehicles
@@ -461,6 +525,7 @@ class HighwaySim(Simulator):
                 road, v, slot=slot, hw_lane=n_lanes - 1 - v.lane, mode=mode, lane_changes=bool(lane_changes[slot]),
                 mobil=self.mobil, check_collisions=tracked,
             ))
+            road.vehicles[-1].spec_idm = v.idm  # what lane_change_is_safe weighs
         ids = [v.vehicle_id for v in spec.vehicles]
         return road, [road.vehicles[ids.index(vid)] for vid in self._tracked]  # step()'s action order
 
@@ -481,10 +546,76 @@ class HighwaySim(Simulator):
             gap=np.where(near, gap, np.nan),
             leader_speed=np.where(near, road.speed[np.maximum(lead, 0)], np.nan),
             collided=np.array([v.crashed for v in self._vehicles], dtype=bool),
+            neighbours=self._neighbours(road.vehicles, slots),
         )
 
+    def _neighbours(self, vehicles, rows: np.ndarray) -> dict[str, np.ndarray] | None:
+        """The lane-change columns of the tracked vehicles ``rows`` (indices into ``vehicles``,
+        the road's), from highway-env's own state, where the scenario's ego changes lanes: every
+        vehicle's lane is highway-env's (its closest lane, in the table's numbering), its front
+        bumper its centre + length/2 along x (:func:`driverstyle.lanes.road_neighbour_features`,
+        SUMO's conventions)."""
+        if not self.scenario.ego_lane_changes:
+            return None
+        return road_neighbour_features(
+            lane=np.array([self.scenario.lanes - 1 - v.lane_index[2] for v in vehicles]),
+            position=np.array([v.position[0] + v.LENGTH / 2 for v in vehicles]),
+            length=np.array([v.LENGTH for v in vehicles]), speed=np.array([v.speed for v in vehicles]),
+            rows=rows, lanes=self.scenario.lanes,
+        )
+
+    def _t(self) -> float:
+        """s since the start of the episode."""
+        return self._env.road.k * self.dt
+
+    def request_lane_changes(self, directions: np.ndarray) -> None:
+        """Learned lane-change decisions of the controlled tracked vehicles (+1 left, −1 right, 0
+        none), SumoSim's semantics: a request is held :data:`LANE_CHANGE_HOLD` s and executed at
+        the first step where :func:`lane_change_is_safe` holds, by highway-env's LANE_LEFT /
+        LANE_RIGHT meta-action (ControlledVehicle's: the target lane index, which the steering
+        controller then follows over ~2–3 s). A vehicle already changing lanes (its target lane
+        not yet its lane) takes no new request; one towards a lane that is not there is ignored."""
+        if not self._controlled:
+            raise SimulationError("request_lane_changes() is for controlled episodes (reset(..., controlled=True))")
+        if len(directions) != len(self._tracked):
+            raise SimulationError(f"request_lane_changes() needs one direction per tracked vehicle ({len(self._tracked)})")
+        t = self._t()
+        for i, (vehicle, d) in enumerate(zip(self._vehicles, np.asarray(directions, dtype=np.int64))):
+            if not d or vehicle.lane_index != vehicle.target_lane_index:
+                continue
+            if not 0 <= self.scenario.lanes - 1 - vehicle.lane_index[2] + int(np.sign(d)) < self.scenario.lanes:
+                continue
+            self.lane_change_requests += 1
+            self._requests[i] = (int(np.sign(d)), t + LANE_CHANGE_HOLD)
+
+    def _execute_lane_changes(self) -> None:
+        """The held requests that are safe now become meta-actions; expired ones are dropped."""
+        if not self._requests:
+            return
+        road, t = self._env.road, self._t()
+        for i, (d, until) in list(self._requests.items()):
+            vehicle = self._vehicles[i]
+            target = (*vehicle.lane_index[:2], vehicle.lane_index[2] - d)  # highway-env counts lanes from the left
+            front, rear = road.neighbour_vehicles(vehicle, target)
+            x, half = vehicle.position[0], vehicle.LENGTH / 2  # centre, m
+            safe = lane_change_is_safe(
+                speed=vehicle.speed, idm=vehicle.spec_idm,
+                # Bumper-to-bumper gaps along the road (centre distance less both half lengths).
+                lead=None if front is None else (front.position[0] - x - front.LENGTH / 2 - half, front.speed),
+                lag=None if rear is None else (x - rear.position[0] - rear.LENGTH / 2 - half, rear.speed, rear.spec_idm),
+            )
+            if safe:
+                self._hw.ControlledVehicle.act(vehicle, META_ACTIONS[d])
+                self.learned_lane_changes += vehicle.target_lane_index != vehicle.lane_index
+                del self._requests[i]
+            elif t + 1e-9 >= until:
+                self.refused_lane_changes += 1
+                del self._requests[i]
+
     def step(self, accel: np.ndarray | None = None) -> FollowerState:
-        self._env.step(self._action(accel))
+        action = self._action(accel)
+        self._execute_lane_changes()
+        self._env.step(action)
         return self._follower_state()
 
     def _command(self, a: np.ndarray) -> np.ndarray:
@@ -564,7 +695,12 @@ class NativeHighwaySim(HighwaySim):
         road = hw.NativeRoad(network=network, np_random=env.np_random, record_history=False)
         for v in spec.vehicles:
             tracked, hw_lane = v.vehicle_id in self._tracked, n_lanes - 1 - v.lane
-            if tracked and self._controlled:
+            if tracked and self._controlled and self.scenario.ego_lane_changes:
+                vehicle = hw.NativeEgo(road, v, hw_lane=hw_lane)
+            elif tracked and self._controlled:
+                # Longitudinal only, as before the lane-change head: highway-env's kinematic
+                # Vehicle (no target_speed: highway-env's MOBIL predicts it braking hard, so no
+                # background vehicle changes into the lane right in front of it).
                 vehicle = hw.NativeVehicle(road, v, hw_lane=hw_lane)
             elif v.vehicle_id == "leader" and spec.leader_speeds is not None:
                 vehicle = hw.NativeVehicle(road, v, hw_lane=hw_lane)
@@ -576,6 +712,7 @@ class NativeHighwaySim(HighwaySim):
             # highway-fast-v0's rule: only the tracked vehicles check collisions (the background's
             # pair tests would cost a third of the run and nothing here reads them).
             vehicle.check_collisions = tracked
+            vehicle.spec_idm = v.idm  # what lane_change_is_safe weighs (SUMO's check, the spec's parameters)
             road.vehicles.append(vehicle)
         ids = [v.vehicle_id for v in spec.vehicles]
         return road, [road.vehicles[ids.index(vid)] for vid in self._tracked]
@@ -598,7 +735,11 @@ class NativeHighwaySim(HighwaySim):
             gap=gap,
             leader_speed=lead_speed,
             collided=np.array([v.crashed for v in self._vehicles], dtype=bool),
+            neighbours=self._neighbours(road.vehicles, np.array([road.vehicles.index(v) for v in self._vehicles])),
         )
+
+    def _t(self) -> float:
+        return self._k * self.dt
 
     def _command(self, a: np.ndarray) -> np.ndarray:
         floor = -np.array([v.speed for v in self._vehicles]) / self.dt  # m/s²: to a stop in one step
@@ -611,6 +752,7 @@ class NativeHighwaySim(HighwaySim):
             leader, speeds = self._replay
             target = speeds[min(self._k + 1, len(speeds) - 1)]
             leader.action = {"steering": 0.0, "acceleration": (target - leader.speed) / self.dt}
+        self._execute_lane_changes()
         self._env.step(action)
         self._k += 1
         for v in self._vehicles + ([self._replay[0]] if self._replay else []):

@@ -24,9 +24,9 @@ from xml.sax.saxutils import quoteattr
 import numpy as np
 
 from driverstyle.scenario import EpisodeSpec, MobilParams, Scenario, VehicleSpec
-from driverstyle.sim.base import FollowerState, Simulator, TrafficState, gaps_to_leaders
+from driverstyle.sim.base import LANE_CHANGE_HOLD, FollowerState, Simulator, TrafficState, gaps_to_leaders
 from driverstyle.idm import EMERGENCY_DECEL, idm_accel
-from driverstyle.lanes import neighbour_features
+from driverstyle.lanes import road_neighbour_features
 from driverstyle.sim.mobil import mobil_decisions
 from driverstyle.types import DriverstyleError, IDMParams, SimulationError
 
@@ -44,7 +44,6 @@ LANE_CHANGE_MODE_LEARNED = 0b11_00_00_00_01
 # Speed mode 0: none of SUMO's checks (safe speed, max accel/decel) override setSpeed, so a
 # controlled vehicle's collisions are its controller's own.
 SPEED_MODE_RAW = 0
-LANE_CHANGE_HOLD = 1.0  # s a requested lane is held; SUMO's model is off, so it stays anyway
 
 _active: "SumoSim | None" = None  # libsumo keeps one simulation per process
 
@@ -367,13 +366,8 @@ class SumoSim(Simulator):
     def _neighbours(self, state: TrafficState, who: np.ndarray, on_road: np.ndarray) -> dict[str, np.ndarray]:
         """The lane-change columns of the tracked vehicles (:func:`driverstyle.lanes.neighbour_features`);
         a lane exists when its index is within the road's lanes (one straight edge)."""
-        lane = state.lane[who]
-        exists_left = on_road & (lane + 1 < self.scenario.lanes)
-        exists_right = on_road & (lane - 1 >= 0)
-        return neighbour_features(
-            group=np.zeros(len(state.lane), dtype=np.int64), lane=state.lane, position=state.position,
-            length=state.length, speed=state.speed, rows=who, left_exists=exists_left, right_exists=exists_right,
-        )
+        return road_neighbour_features(lane=state.lane, position=state.position, length=state.length, speed=state.speed,
+                                       rows=who, lanes=self.scenario.lanes, on_road=on_road)
 
     def _lane_change_step(self, t: float) -> None:
         import libsumo

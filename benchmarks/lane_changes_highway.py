@@ -1,0 +1,137 @@
+"""The same learned driver's lane changes in SUMO and in highway-env (issue 20 §3, "The same
+driver in highway-env").
+
+Learns Style BC with ``train``'s defaults from ``generate --scenario lane_changing`` (default: the
+built-in styles, 4 drivers × 4 episodes × 60 s per style, seed 0; or ``--demos TABLE``, or an
+already trained ``--model``), then runs ``crosscheck --scenario lane_changing`` driver by driver:
+``--episodes`` free episodes per driver and simulator (default 8 × 60 s, seeds from ``--seed``
+1000, other seeds than the demonstrations'), from the same seeded initial conditions and the
+same lane-change draws in SUMO (the learned decisions under LC2013's safe-gap check) and in
+highway-env (its LANE_LEFT / LANE_RIGHT meta-actions under the same safe-gap rule,
+``driverstyle.sim.highway.lane_change_is_safe``), native mode (highway-env's own traffic,
+kinematics and neighbour search) and the matched control.
+
+Prints per driver the lane changes per km (and how many changes that counts) in each simulator,
+and checks: every driver's highway-env (native) rate within ±25 % of its SUMO rate (a driver
+with no change in SUMO must make none in highway-env either), the styles' order of lane-change
+rate (aggressive > conservative > keep_speed) in both, 0 collisions. Writes ``--out``/
+``crosscheck.json`` after every driver (a run cut short keeps what it measured). Exits 1 when a
+check fails.
+
+    python benchmarks/lane_changes_highway.py [--demos lc.parquet | --model lc_model.pt]
+                                              [--episodes 8] [--duration 60] [--seed 1000] [--out DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ORDER = ("aggressive", "conservative", "keep_speed")
+TOLERANCE = 0.25  # relative, highway-env's rate against SUMO's (issue 20)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--demos", default=None, help="lane_changing demonstrations to learn from (default: record them)")
+    ap.add_argument("--model", default=None, help="a model trained on such demonstrations (skips learning)")
+    ap.add_argument("--episodes", type=int, default=8, help="free episodes per driver and simulator")
+    ap.add_argument("--duration", type=float, default=60.0, help="s per free episode")
+    ap.add_argument("--seed", type=int, default=1000, help="seed of the free episodes")
+    ap.add_argument("--out", default="lane-changes-highway", help="folder for crosscheck.json and episodes.parquet")
+    args = ap.parse_args()
+
+    from driverstyle.crosscheck import crosscheck, format_crosscheck, write_crosscheck
+
+    model = _model(args)
+    # Styles interleaved, so that a run cut short has measured every style.
+    by_style = {s: [d for d in model.driver_ids if model.driver_styles.get(d) == s] for s in ORDER}
+    drivers = [d for group in zip(*by_style.values()) for d in group]
+    drivers += [d for d in model.driver_ids if d not in drivers]
+    results, frames, out = [], [], Path(args.out)
+    start = time.perf_counter()
+    for i, driver in enumerate(drivers, 1):
+        r, rows = crosscheck(model, driver=driver, scenario="lane_changing", episodes=args.episodes, duration=args.duration,
+                             seed=args.seed, progress=False)
+        results += r
+        frames.append(rows)
+        write_crosscheck(results, _concat(frames), out)
+        lc = r[0]["lane_changes"]
+        print(f"[{time.perf_counter() - start:.0f} s] {i}/{len(drivers)} {driver}: per km SUMO {_rate(lc['sumo'])}, "
+              f"highway-env native {_rate(lc['native'])}, matched {_rate(lc['highway_env'])}", flush=True)
+    print()
+    print(format_crosscheck(results))
+    failures = checks(results)
+    for f in failures:
+        print(f"FAIL: {f}")
+    if not failures:
+        print("OK: every check passed")
+    print(f"wrote {out / 'crosscheck.json'}")
+    return 1 if failures else 0
+
+
+def _model(args):
+    from driverstyle.learn.model import load
+
+    if args.model:
+        return load(args.model)
+    from driverstyle.generate import generate
+    from driverstyle.learn.recipe import default_config, learn
+    from driverstyle.table import read_table
+
+    table = read_table(args.demos) if args.demos else generate(
+        scenario="lane_changing", drivers_per_style=4, episodes=4, duration=60.0, seed=0, progress=False).table
+    start = time.perf_counter()
+    model = learn(table, algo="stylebc", config=default_config(table, algo="stylebc"), progress=False)
+    print(f"learned Style BC ({model.config.prior} prior, lane-change head {'on' if model.has_lane_head else 'off'}) "
+          f"in {time.perf_counter() - start:.0f} s", flush=True)
+    return model
+
+
+def _concat(frames):
+    import pandas as pd
+
+    return pd.concat(frames, ignore_index=True)
+
+
+def _rate(f: dict) -> str:
+    return "—" if f["per_km"] is None else f"{f['per_km']:.2f} ({f['lane_changes']} in {f['km']:.1f} km)"
+
+
+def checks(results: list[dict], *, mode: str = "native") -> list[str]:
+    """The module docstring's checks of highway-env's ``mode`` ("native" or "highway_env", the
+    matched control) against SUMO."""
+    from driverstyle.crosscheck import lane_change_order
+
+    failures = []
+    for r in results:
+        s, h = r["lane_changes"]["sumo"], r["lane_changes"][mode]
+        if s["lane_changes"] == 0:
+            if h["lane_changes"]:
+                failures.append(f"{r['driver_id']}: {h['lane_changes']} lane change(s) in highway-env, none in SUMO")
+        elif not abs(h["per_km"] / s["per_km"] - 1) <= TOLERANCE:
+            failures.append(f"{r['driver_id']} ({r['style']}): {h['per_km']:.2f} lane changes/km in highway-env, "
+                            f"not within {TOLERANCE:.0%} of its {s['per_km']:.2f} in SUMO ({h['lane_changes']} and {s['lane_changes']} changes)")
+    for name in ("sumo", mode):
+        means = {}
+        for r in results:
+            if r["style"]:
+                means.setdefault(r["style"], []).append(r["lane_changes"][name]["per_km"] or 0.0)
+        present = [st for st in ORDER if st in means]
+        for faster, slower in zip(present, present[1:]):
+            if not np.mean(means[faster]) > np.mean(means[slower]):
+                failures.append(f"{name}: lane-change rate {faster} {np.mean(means[faster]):.2f}/km is not above "
+                                f"{slower} {np.mean(means[slower]):.2f}/km (order {' < '.join(lane_change_order(results, name))})")
+    collisions = sum(r[k]["collisions"] for r in results for k in ("sumo", "highway_env")) + sum(r["native"]["highway_env"]["collisions"] for r in results)
+    if collisions:
+        failures.append(f"{collisions} episode(s) ended in a collision")
+    return failures
+
+
+if __name__ == "__main__":
+    sys.exit(main())

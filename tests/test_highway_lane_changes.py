@@ -1,0 +1,135 @@
+"""Learned lane changes in highway-env (issue 20 §3): the meta-action is executed into a free
+lane and refused where SUMO's safe-gap rule refuses it, in both highway-env modes; crosscheck
+compares the lane-change rates of SUMO and highway-env and writes them into crosscheck.json."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from driverstyle.idm import idm_desired_gap
+from driverstyle.scenario import EpisodeSpec, VehicleSpec, load_scenario
+from driverstyle.sim.base import run_episode
+from driverstyle.sim.highway import HighwaySim, NativeHighwaySim, lane_change_is_safe
+from driverstyle.types import POLICY_VTYPE_IDM, SimulationError
+
+P = POLICY_VTYPE_IDM
+
+
+class _Requests:
+    """Holds its speed and asks for lane changes on a script: ``plan(t)`` → direction."""
+
+    def __init__(self, plan):
+        self.plan = plan
+
+    def __call__(self, state):
+        return np.zeros(len(state.speed))
+
+    def lane_changes(self, state):
+        return np.full(len(state.speed), self.plan(state.t))
+
+
+@pytest.fixture(scope="module")
+def lane_changing():
+    return load_scenario("lane_changing")
+
+
+def _spec(sc, *others, duration=6.0):
+    """The ego in the middle lane at 25 m/s, its leader 145 m ahead, and ``others``:
+    (id, lane, front bumper m, speed m/s)."""
+    car = dict(length=5.0, idm=P, lane_changes=False)
+    vehicles = [VehicleSpec(vehicle_id="ego", role="ego", lane=1, position=200.0, speed=25.0, **{**car, "lane_changes": True}),
+                VehicleSpec(vehicle_id="leader", role="leader", lane=1, position=350.0, speed=25.0, **car)]
+    vehicles += [VehicleSpec(vehicle_id=vid, role="background", lane=lane, position=pos, speed=v, **car) for vid, lane, pos, v in others]
+    return EpisodeSpec(0, duration, sc.step_length, tuple(vehicles))
+
+
+def test_the_safety_rule_is_sumos_safe_gaps():
+    """lane_change_is_safe: the new leader's gap ≥ the changer's IDM s*, the new follower's gap ≥
+    the follower's s* behind the changer; nobody there is safe, a car alongside never is."""
+    lead_need = float(idm_desired_gap(25.0, 20.0, accel=P.accel, decel=P.decel, tau=P.tau, min_gap=P.min_gap))
+    lag_need = float(idm_desired_gap(30.0, 25.0, accel=P.accel, decel=P.decel, tau=P.tau, min_gap=P.min_gap))
+    assert lead_need > P.min_gap + 25.0 * P.tau and lag_need > P.min_gap + 30.0 * P.tau  # both closing: more than T·v + s0
+    assert lane_change_is_safe(speed=25.0, idm=P, lead=None, lag=None)
+    assert lane_change_is_safe(speed=25.0, idm=P, lead=(lead_need, 20.0), lag=(lag_need, 30.0, P))
+    assert not lane_change_is_safe(speed=25.0, idm=P, lead=(lead_need - 0.1, 20.0), lag=None)
+    assert not lane_change_is_safe(speed=25.0, idm=P, lead=None, lag=(lag_need - 0.1, 30.0, P))
+    assert not lane_change_is_safe(speed=25.0, idm=P, lead=(-3.0, 25.0), lag=None)
+
+
+@pytest.mark.parametrize("sim_class", [HighwaySim, NativeHighwaySim])
+def test_a_request_into_a_free_lane_is_steered_there_by_the_meta_action(lane_changing, sim_class):
+    with sim_class(lane_changing) as sim:
+        rows = run_episode(sim, _spec(lane_changing), controller=_Requests(lambda t: 1 if t < 0.5 else 0))
+        assert (sim.lane_change_requests, sim.learned_lane_changes, sim.refused_lane_changes) == (1, 1, 0)
+    # One change, to the left (lane 2), recorded on the step the lane number changes; the
+    # steering controller takes several steps to get there (highway-env's lateral dynamics).
+    assert rows["lane_change"].tolist().count(1) == 1 and not (rows["lane_change"] == -1).any()
+    assert rows["lane"].iloc[0] == 1 and rows["lane"].iloc[-1] == 2
+    assert rows.loc[rows["lane_change"] == 1, "t"].iloc[0] >= 0.3
+    assert not rows["collision"].any()
+    # The neighbour columns come from highway-env's state: in the middle lane both sides exist.
+    first = rows.iloc[0]
+    assert first["left_lane_exists"] and first["right_lane_exists"] and np.isnan(first["left_leader_gap"])
+
+
+@pytest.mark.parametrize("sim_class", [HighwaySim, NativeHighwaySim])
+@pytest.mark.parametrize("blocker", [("alongside", 2, 201.0, 25.0), ("fast follower", 2, 170.0, 33.0)], ids=["alongside", "fast-follower"])
+def test_a_request_into_a_blocked_lane_is_refused(lane_changing, sim_class, blocker):
+    """A car alongside (negative gap), or one 25 m behind closing at 8 m/s (its IDM s* behind
+    the ego is ~120 m):
+    the request is held 1 s and dropped, the ego keeps its lane and nobody collides; the free
+    lane on the other side is taken afterwards."""
+    with sim_class(lane_changing) as sim:
+        rows = run_episode(sim, _spec(lane_changing, ("blocker", *blocker[1:]), duration=4.0),
+                           controller=_Requests(lambda t: 1 if t < 0.5 else (-1 if 2.0 <= t < 2.2 else 0)))
+        assert sim.learned_lane_changes == 1 and sim.refused_lane_changes == 1
+    assert not (rows["lane"] == 2).any() and (rows["lane"].iloc[-1] == 0)
+    assert not rows["collision"].any()
+
+
+def test_requests_need_a_controlled_episode(lane_changing):
+    with HighwaySim(lane_changing) as sim:
+        sim.reset(_spec(lane_changing))
+        with pytest.raises(SimulationError, match="controlled episodes"):
+            sim.request_lane_changes(np.array([1]))
+
+
+def test_crosscheck_on_lane_changing_writes_the_lane_change_rates(tmp_path, capsys):
+    """A model with the lane-change head (learned in the test from a small lane_changing
+    recording) in all three simulators: crosscheck.json carries each one's rate, printed too."""
+    from driverstyle.crosscheck import crosscheck, format_crosscheck, write_crosscheck
+    from driverstyle.generate import generate
+    from driverstyle.learn.model import TrainConfig, save
+    from driverstyle.learn.train import train
+
+    demos = generate(scenario="lane_changing", styles=["aggressive"], drivers_per_style=1, episodes=2, duration=30.0,
+                     seed=0, progress=False).table
+    model = train(demos, config=TrainConfig(shared_sizes=(16,), policy_sizes=(16,), epochs=3, seed=0), progress=False)
+    assert model.has_lane_head
+    results, rows = crosscheck(model, scenario="lane_changing", episodes=1, duration=30.0, progress=False)
+    (r,) = json.loads(write_crosscheck(results, rows, tmp_path).read_text())
+    lc = r["lane_changes"]
+    assert set(lc) == {"sumo", "highway_env", "native"}
+    for name, figures in lc.items():
+        episodes = rows[rows["source"] == {"sumo": "sumo", "highway_env": "highway-env", "native": "highway-env-native"}[name]]
+        assert figures["lane_changes"] == int((episodes["lane_change"] != 0).sum())
+        assert figures["km"] > 0.3 and figures["per_km"] == pytest.approx(figures["lane_changes"] / figures["km"])
+    for name in ("highway_env", "native"):
+        assert lc[name]["learned_lane_changes"] <= lc[name]["lane_change_requests"]
+    for stats in (r["sumo"], r["highway_env"], r["native"]["highway_env"]):
+        assert stats["collisions"] == 0
+    printed = format_crosscheck(results)
+    assert "lane changes per km" in printed and f"{lc['sumo']['per_km']:.2f} ({lc['sumo']['lane_changes']})" in printed
+
+    # The command line: a scenario that does not exist is one line, exit 2.
+    from driverstyle.cli import main
+
+    save(model, tmp_path / "m.pt")
+    capsys.readouterr()
+    code = main(["crosscheck", str(tmp_path / "m.pt"), "--scenario", "roundabout", "--out", str(tmp_path / "cc"), "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "'roundabout'" in err and "lane_changing" in err
+    assert not (tmp_path / "cc").exists()
