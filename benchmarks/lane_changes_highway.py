@@ -20,6 +20,7 @@ check fails.
 
     python benchmarks/lane_changes_highway.py [--demos lc.parquet | --model lc_model.pt]
                                               [--episodes 8] [--duration 60] [--seed 1000] [--out DIR]
+    python benchmarks/lane_changes_highway.py --from-json DIR/crosscheck.json   # the figures again, no run
 """
 
 from __future__ import annotations
@@ -44,9 +45,13 @@ def main() -> int:
     ap.add_argument("--duration", type=float, default=60.0, help="s per free episode")
     ap.add_argument("--seed", type=int, default=1000, help="seed of the free episodes")
     ap.add_argument("--out", default="lane-changes-highway", help="folder for crosscheck.json and episodes.parquet")
+    ap.add_argument("--from-json", default=None, help="print the figures and checks of this crosscheck.json (a run's, even cut short)")
     args = ap.parse_args()
 
     from driverstyle.crosscheck import crosscheck, format_crosscheck, write_crosscheck
+
+    if args.from_json:
+        return report(json.loads(Path(args.from_json).read_text()))
 
     model = _model(args)
     # Styles interleaved, so that a run cut short has measured every style.
@@ -64,14 +69,36 @@ def main() -> int:
         lc = r[0]["lane_changes"]
         print(f"[{time.perf_counter() - start:.0f} s] {i}/{len(drivers)} {driver}: per km SUMO {_rate(lc['sumo'])}, "
               f"highway-env native {_rate(lc['native'])}, matched {_rate(lc['highway_env'])}", flush=True)
+    code = report(results)
+    print(f"wrote {out / 'crosscheck.json'}")
+    return code
+
+
+def report(results: list[dict]) -> int:
+    """crosscheck's tables, the per-style sums and the checks; 1 when a check fails."""
+    from driverstyle.crosscheck import format_crosscheck
+
     print()
     print(format_crosscheck(results))
+    print()
+    print(f"per style (all its drivers' changes / km): {'style':<13} {'SUMO':>20} {'native':>20} {'Δ':>6} {'matched':>20} {'Δ':>6}")
+    for style in ORDER:
+        rs = [r for r in results if r["style"] == style]
+        if not rs:
+            continue
+        sums = {k: (sum(r["lane_changes"][k]["lane_changes"] for r in rs), sum(r["lane_changes"][k]["km"] for r in rs))
+                for k in ("sumo", "native", "highway_env")}
+        rate = {k: n / km for k, (n, km) in sums.items()}
+        rel = {k: "—" if rate["sumo"] == 0 else f"{rate[k] / rate['sumo'] - 1:+.0%}" for k in rate}
+        cell = {k: f"{rate[k]:.2f} ({sums[k][0]} in {sums[k][1]:.0f} km)" for k in rate}
+        print(f"{'':<43}{style:<13} {cell['sumo']:>20} {cell['native']:>20} {rel['native']:>6} {cell['highway_env']:>20} {rel['highway_env']:>6}"
+              f"   ({len(rs)} drivers)")
     failures = checks(results)
     for f in failures:
         print(f"FAIL: {f}")
+    print("control (matched mode):", "; ".join(checks(results, mode="highway_env")) or "every check passed")
     if not failures:
         print("OK: every check passed")
-    print(f"wrote {out / 'crosscheck.json'}")
     return 1 if failures else 0
 
 

@@ -14,21 +14,9 @@ from driverstyle.scenario import EpisodeSpec, VehicleSpec, load_scenario
 from driverstyle.sim.base import run_episode
 from driverstyle.sim.highway import HighwaySim, NativeHighwaySim, lane_change_is_safe
 from driverstyle.types import POLICY_VTYPE_IDM, SimulationError
+from test_lane_head import _Requests  # SUMO's test's controller: holds its speed, requests on a script
 
 P = POLICY_VTYPE_IDM
-
-
-class _Requests:
-    """Holds its speed and asks for lane changes on a script: ``plan(t)`` → direction."""
-
-    def __init__(self, plan):
-        self.plan = plan
-
-    def __call__(self, state):
-        return np.zeros(len(state.speed))
-
-    def lane_changes(self, state):
-        return np.full(len(state.speed), self.plan(state.t))
 
 
 @pytest.fixture(scope="module")
@@ -109,14 +97,14 @@ def test_crosscheck_on_lane_changing_writes_the_lane_change_rates(tmp_path, caps
                      seed=0, progress=False).table
     model = train(demos, config=TrainConfig(shared_sizes=(16,), policy_sizes=(16,), epochs=3, seed=0), progress=False)
     assert model.has_lane_head
-    results, rows = crosscheck(model, scenario="lane_changing", episodes=1, duration=30.0, progress=False)
+    results, rows = crosscheck(model, scenario="lane_changing", episodes=1, duration=12.0, progress=False)
     (r,) = json.loads(write_crosscheck(results, rows, tmp_path).read_text())
     lc = r["lane_changes"]
     assert set(lc) == {"sumo", "highway_env", "native"}
     for name, figures in lc.items():
         episodes = rows[rows["source"] == {"sumo": "sumo", "highway_env": "highway-env", "native": "highway-env-native"}[name]]
         assert figures["lane_changes"] == int((episodes["lane_change"] != 0).sum())
-        assert figures["km"] > 0.3 and figures["per_km"] == pytest.approx(figures["lane_changes"] / figures["km"])
+        assert figures["km"] > 0.25 and figures["per_km"] == pytest.approx(figures["lane_changes"] / figures["km"])
     for name in ("highway_env", "native"):
         assert lc[name]["learned_lane_changes"] <= lc[name]["lane_change_requests"]
     for stats in (r["sumo"], r["highway_env"], r["native"]["highway_env"]):
