@@ -12,7 +12,7 @@ import pytest
 from driverstyle.idm import idm_desired_gap
 from driverstyle.scenario import EpisodeSpec, VehicleSpec, load_scenario
 from driverstyle.sim.base import run_episode
-from driverstyle.sim.highway import HighwaySim, NativeHighwaySim, lane_change_is_safe
+from driverstyle.sim.highway import SUMO_CHECKS_SAFE_GAPS, HighwaySim, NativeHighwaySim, lane_change_is_safe
 from driverstyle.types import POLICY_VTYPE_IDM, SimulationError
 from test_lane_head import _Requests  # SUMO's test's controller: holds its speed, requests on a script
 
@@ -34,9 +34,10 @@ def _spec(sc, *others, duration=6.0):
     return EpisodeSpec(0, duration, sc.step_length, tuple(vehicles))
 
 
-def test_the_safety_rule_is_sumos_safe_gaps():
-    """lane_change_is_safe: the new leader's gap ≥ the changer's IDM s*, the new follower's gap ≥
-    the follower's s* behind the changer; nobody there is safe, a car alongside never is."""
+def test_the_safety_rule_is_sumos_check():
+    """lane_change_is_safe, SUMO's safe gaps: the new leader's gap ≥ the changer's IDM s*, the new
+    follower's gap ≥ the follower's s* behind the changer; SUMO's no-immediate-collision check:
+    both gaps positive. Nobody there is safe, a car alongside never is."""
     lead_need = float(idm_desired_gap(25.0, 20.0, accel=P.accel, decel=P.decel, tau=P.tau, min_gap=P.min_gap))
     lag_need = float(idm_desired_gap(30.0, 25.0, accel=P.accel, decel=P.decel, tau=P.tau, min_gap=P.min_gap))
     assert lead_need > P.min_gap + 25.0 * P.tau and lag_need > P.min_gap + 30.0 * P.tau  # both closing: more than T·v + s0
@@ -45,6 +46,10 @@ def test_the_safety_rule_is_sumos_safe_gaps():
     assert not lane_change_is_safe(speed=25.0, idm=P, lead=(lead_need - 0.1, 20.0), lag=None)
     assert not lane_change_is_safe(speed=25.0, idm=P, lead=None, lag=(lag_need - 0.1, 30.0, P))
     assert not lane_change_is_safe(speed=25.0, idm=P, lead=(-3.0, 25.0), lag=None)
+    room = dict(safe_gaps=False)
+    assert lane_change_is_safe(speed=25.0, idm=P, lead=(0.5, 20.0), lag=(0.5, 30.0, P), **room)
+    assert not lane_change_is_safe(speed=25.0, idm=P, lead=(-3.0, 25.0), lag=None, **room)
+    assert not lane_change_is_safe(speed=25.0, idm=P, lead=None, lag=(0.0, 25.0, P), **room)
 
 
 @pytest.mark.parametrize("sim_class", [HighwaySim, NativeHighwaySim])
@@ -70,6 +75,8 @@ def test_a_request_into_a_blocked_lane_is_refused(lane_changing, sim_class, bloc
     the ego is ~120 m):
     the request is held 1 s and dropped, the ego keeps its lane and nobody collides; the free
     lane on the other side is taken afterwards."""
+    if blocker[0] == "fast follower" and not SUMO_CHECKS_SAFE_GAPS:
+        pytest.skip("SUMO's learned mode checks only immediate collisions; the controller judges the gaps before")
     with sim_class(lane_changing) as sim:
         rows = run_episode(sim, _spec(lane_changing, ("blocker", *blocker[1:]), duration=4.0),
                            controller=_Requests(lambda t: 1 if t < 0.5 else (-1 if 2.0 <= t < 2.2 else 0)))

@@ -96,6 +96,7 @@ from driverstyle.idm import idm_accel, idm_desired_gap, sumo_idm_next_speed
 from driverstyle.lanes import road_neighbour_features
 from driverstyle.scenario import EpisodeSpec, MobilParams, Scenario, VehicleSpec
 from driverstyle.sim.base import LANE_CHANGE_HOLD, FollowerState, Simulator
+from driverstyle.sim.sumo import LANE_CHANGE_MODE_LEARNED
 from driverstyle.types import GAP_RANGE, DriverstyleError, IDMParams, SimulationError
 
 #: Acceleration range (m/s²) of the ego's ``ContinuousAction``: SUMO's emergency deceleration to
@@ -112,29 +113,40 @@ _NODES = ("0", "1")  # highway-env's node names of a straight road
 META_ACTIONS = {1: "LANE_LEFT", -1: "LANE_RIGHT"}
 
 
-def lane_change_is_safe(*, speed: float, idm: IDMParams, lead: tuple[float, float] | None,
-                        lag: tuple[float, float, IDMParams] | None) -> bool:
-    """The safety rule of a learned lane change in highway-env (whose ``MDPVehicle`` has none),
-    the one place it is decided: SUMO's own check for the same request (LC2013's safe gaps under
-    :data:`~driverstyle.sim.sumo.LANE_CHANGE_MODE_LEARNED`, for IDM vehicles). The change is
-    safe when the gap to the target lane's new leader is at least the changer's IDM desired gap
-    behind it, and the gap to its new follower at least that follower's desired gap behind the
-    changer (:func:`~driverstyle.idm.idm_desired_gap`: s0 + max(0, v·T + v·Δv/(2√(ab))), each
-    vehicle with its own parameters). So the new follower need not brake harder than about its
-    IDM ``a`` (at s = s* the IDM's interaction term is a), nor the changer; a vehicle alongside
-    (a negative gap) always blocks.
+#: Whether SUMO checks a learned request's safe gaps (LC2013's, lane-change mode bits 8-9 = 11)
+#: or only that it causes no immediate collision (bits 8-9 = 01): highway-env applies the same.
+SUMO_CHECKS_SAFE_GAPS = (LANE_CHANGE_MODE_LEARNED >> 8) & 0b11 == 0b11
 
-    ``speed`` (m/s) and ``idm``: the changer's; ``lead``: (gap m bumper to bumper, speed m/s)
-    of the new leader, ``lag``: (gap m, speed m/s, IDM parameters) of the new follower; None
-    where the target lane has no such vehicle (at any distance).
+
+def lane_change_is_safe(*, speed: float, idm: IDMParams, lead: tuple[float, float] | None,
+                        lag: tuple[float, float, IDMParams] | None, safe_gaps: bool = SUMO_CHECKS_SAFE_GAPS) -> bool:
+    """The safety rule of a learned lane change in highway-env (whose ``MDPVehicle`` has none),
+    the one place it is decided: SUMO's own check of the same request, as
+    :data:`~driverstyle.sim.sumo.LANE_CHANGE_MODE_LEARNED` sets it (``safe_gaps``).
+
+    - ``safe_gaps`` (bits 8-9 = 11, LC2013's safe gaps, for IDM vehicles
+      ``MSCFModel_IDM::getSecureGap`` plus the minGap): the gap to the target lane's new leader
+      must be at least the changer's IDM desired gap behind it, and the gap to its new follower
+      at least that follower's desired gap behind the changer
+      (:func:`~driverstyle.idm.idm_desired_gap`: s0 + max(0, v·T + v·Δv/(2√(ab))), each vehicle
+      with its own parameters). At s = s* the IDM's interaction term is a, so the new follower
+      need not brake harder than about its ``a``, nor the changer.
+    - otherwise (bits 8-9 = 01, no immediate collision): both gaps positive (nobody alongside).
+
+    A vehicle alongside (a negative gap) always blocks. ``speed`` (m/s) and ``idm``: the
+    changer's; ``lead``: (gap m bumper to bumper, speed m/s) of the new leader, ``lag``: (gap m,
+    speed m/s, IDM parameters) of the new follower; None where the target lane has no such
+    vehicle (at any distance).
     """
     if lead is not None:
         gap, lead_speed = lead
-        if gap < idm_desired_gap(speed, lead_speed, accel=idm.accel, decel=idm.decel, tau=idm.tau, min_gap=idm.min_gap):
+        if not (gap >= idm_desired_gap(speed, lead_speed, accel=idm.accel, decel=idm.decel, tau=idm.tau, min_gap=idm.min_gap)
+                if safe_gaps else gap > 0.0):
             return False
     if lag is not None:
         gap, lag_speed, p = lag
-        if gap < idm_desired_gap(lag_speed, speed, accel=p.accel, decel=p.decel, tau=p.tau, min_gap=p.min_gap):
+        if not (gap >= idm_desired_gap(lag_speed, speed, accel=p.accel, decel=p.decel, tau=p.tau, min_gap=p.min_gap)
+                if safe_gaps else gap > 0.0):
             return False
     return True
 
