@@ -46,7 +46,8 @@ from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
-from driverstyle.sim.sumo import LANE_CHANGE_HOLD, LANE_CHANGE_MODE_LEARNED, _ensure_sumo_home, sumo_binary
+from driverstyle.sim.base import LANE_CHANGE_HOLD
+from driverstyle.sim.sumo import LANE_CHANGE_MODE_LEARNED, _ensure_sumo_home, sumo_binary
 from driverstyle.types import DriverstyleError, ScenarioError, SimulationError
 
 #: Speed mode of a controlled vehicle (TraCI bits): 1 regard the safe speed (junctions, red
@@ -339,7 +340,7 @@ class NetworkSim:
     def request_lane_changes(self, ids: list[str], directions: np.ndarray) -> None:
         """Ask SUMO for the lane changes ``directions`` (+1 left, −1 right, 0 none; one per id) of
         vehicles under :meth:`take_control` with ``learned_lane_changes``: each is executed
-        within :data:`~driverstyle.sim.sumo.LANE_CHANGE_HOLD` s where it causes no immediate
+        within :data:`~driverstyle.sim.base.LANE_CHANGE_HOLD` s where it causes no immediate
         collision (the gaps it needs are the caller's to judge first:
         :func:`~driverstyle.sim.mobil.safe_lane_requests`)."""
         change = self._lib.vehicle.changeLaneRelative
