@@ -74,14 +74,23 @@ def test_a_request_into_a_free_lane_is_steered_there_by_the_meta_action(lane_cha
 def test_a_request_into_a_blocked_lane_is_refused(lane_changing, sim_class, blocker):
     """A car alongside (negative gap), or one 25 m behind closing at 8 m/s (its IDM s* behind
     the ego is ~120 m):
-    the request is held 1 s and dropped, the ego keeps its lane and nobody collides; the free
-    lane on the other side is taken afterwards."""
-    if blocker[0] == "fast follower" and not SUMO_CHECKS_SAFE_GAPS:
-        pytest.skip("SUMO's learned mode checks only immediate collisions; the controller judges the gaps before")
+    the ego keeps its lane and nobody collides; the free lane on the other side is taken
+    afterwards. The car alongside is refused by the adapter (held 1 s, dropped); the fast follower,
+    where the adapter checks only immediate collisions (SUMO's learned mode today), by MOBIL's
+    safety criterion in the controller, before any request (as drive's controller does)."""
+    from driverstyle.sim.mobil import safe_lane_requests
+
+    plan = _Requests(lambda t: 1 if t < 0.5 else (-1 if 2.0 <= t < 2.2 else 0))
+    by_controller = blocker[0] == "fast follower" and not SUMO_CHECKS_SAFE_GAPS
+    controller = plan
+    if by_controller:
+        class _Judged(_Requests):
+            def lane_changes(self, state):
+                return safe_lane_requests(plan.lane_changes(state), state.neighbours, state.speed)
+        controller = _Judged(plan.plan)
     with sim_class(lane_changing) as sim:
-        rows = run_episode(sim, _spec(lane_changing, ("blocker", *blocker[1:]), duration=4.0),
-                           controller=_Requests(lambda t: 1 if t < 0.5 else (-1 if 2.0 <= t < 2.2 else 0)))
-        assert sim.learned_lane_changes == 1 and sim.refused_lane_changes == 1
+        rows = run_episode(sim, _spec(lane_changing, ("blocker", *blocker[1:]), duration=4.0), controller=controller)
+        assert sim.learned_lane_changes == 1 and sim.refused_lane_changes == (0 if by_controller else 1)
     assert not (rows["lane"] == 2).any() and (rows["lane"].iloc[-1] == 0)
     assert not rows["collision"].any()
 
