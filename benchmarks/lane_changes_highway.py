@@ -6,9 +6,10 @@ built-in styles, 4 drivers × 4 episodes × 60 s per style, seed 0; or ``--demos
 already trained ``--model``), then runs ``crosscheck --scenario lane_changing`` driver by driver:
 ``--episodes`` free episodes per driver and simulator (default 8 × 60 s, seeds from ``--seed``
 1000, other seeds than the demonstrations'), from the same seeded initial conditions and the
-same lane-change draws in SUMO (the learned decisions under LC2013's safe-gap check) and in
-highway-env (its LANE_LEFT / LANE_RIGHT meta-actions under the same safe-gap rule,
-``driverstyle.sim.highway.lane_change_is_safe``), native mode (highway-env's own traffic,
+same lane-change draws in SUMO and in highway-env (its LANE_LEFT / LANE_RIGHT meta-actions), each
+decision first judged by MOBIL's safety criterion in the controller
+(``driverstyle.sim.mobil.safe_lane_requests``), then by each simulator's check of SUMO's learned
+lane-change mode (``driverstyle.sim.highway.lane_change_is_safe`` in highway-env), native mode (highway-env's own traffic,
 kinematics and neighbour search) and the matched control.
 
 Prints per driver the lane changes per km (and how many changes that counts) in each simulator,
