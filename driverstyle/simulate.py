@@ -353,12 +353,18 @@ class _LaneLog:
     def moved(self, tracked, state, rows: np.ndarray, dt: float) -> None:
         lane, edge = state.lane[rows], state.edge[rows]
         changed = (edge == tracked.last_edge[rows]) & (lane != tracked.last_lane[rows]) & (edge >= 0)
-        np.add.at(self.changes, tracked.driver[rows], changed)
-        np.add.at(self.metres, tracked.driver[rows], np.nan_to_num(state.speed[rows]) * dt)
+        slot = self._slots(tracked.driver[rows])
+        # bincount rather than np.add.at: this runs every step for every learned vehicle.
+        self.changes += np.bincount(slot, weights=changed, minlength=len(self.changes)).astype(np.int64)
+        self.metres += np.bincount(slot, weights=np.nan_to_num(state.speed[rows]) * dt, minlength=len(self.metres))
         tracked.last_lane[rows], tracked.last_edge[rows] = lane, edge
 
     def asked(self, driver: np.ndarray, decisions: np.ndarray) -> None:
-        np.add.at(self.requests, driver, decisions != 0)
+        self.requests += np.bincount(self._slots(driver), weights=decisions != 0, minlength=len(self.requests)).astype(np.int64)
+
+    def _slots(self, driver: np.ndarray) -> np.ndarray:
+        """Each driver index's slot (−1, the population, is the last)."""
+        return np.where(driver < 0, len(self.changes) - 1, driver)
 
     def by_style(self, model) -> dict[str, dict]:
         """Per style (``population`` for −1, ``""`` for drivers without one): ``changes``,
