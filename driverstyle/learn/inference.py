@@ -42,6 +42,11 @@ class MeanPolicy:
     the style policy only when some row has weight > 0, and of the last layer only the mean
     column. Vehicles come and go, so the driver index is given per call (or once, for a fixed
     set).
+
+    The hidden layers run in sigmoid form (:meth:`_sigmoid_form`): tanh(z) = 2σ(2z) − 1, with
+    the 2 and the −1 folded into the weights once, because torch's tanh is scalar code on CPU
+    while its sigmoid is vectorised (measured on 1,000 × 128 floats: 0.64 against 0.13 ms; the
+    tanh calls were half the forward). The outputs agree with tanh's to ~1e-6.
     """
 
     def __init__(self, model: StyleBCModel, driver_index: np.ndarray | int | None = None) -> None:
@@ -50,7 +55,7 @@ class MeanPolicy:
         linears = lambda *seqs: [(plain(m.weight).T.contiguous(), plain(m.bias)) for seq in seqs for m in seq if isinstance(m, nn.Linear)]  # noqa: E731
         self.model = model
         self.driver_index = driver_index
-        self.target = self._mean_only(linears(net.target.shared, net.target.policy))
+        self.target, _ = self._sigmoid_form(self._mean_only(linears(net.target.shared, net.target.policy)))
         self.style = None
         if model.uses_styles and net.style is not None:
             layers = linears(net.style.shared, net.style.policy)
@@ -62,8 +67,9 @@ class MeanPolicy:
             layers[self.head] = (w[:width].contiguous(), b)
             # One row per driver, and a last one for POPULATION (−1 indexes it; its weight is 0).
             bias = torch.cat([torch.addmm(b, codes, w[width:]) if net.style.prior is None else b.expand(len(codes), -1), b[None, :]]).numpy()
-            self.style = self._mean_only(layers)
-            self.style_bias = np.ascontiguousarray(bias[:, :1] if self.head == len(layers) - 1 else bias)
+            self.style, self.style_bias = self._sigmoid_form(self._mean_only(layers), self.head,
+                                                             torch.from_numpy(bias[:, :1] if self.head == len(layers) - 1 else bias))
+            self.style_bias = np.ascontiguousarray(self.style_bias.numpy())
             self.weights = np.append(model.driver_weights, 0.0).astype(np.float32)
         self.obs_mean, self.obs_std = plain(net.obs_mean), plain(net.obs_std)
         self.act_mean, self.act_std = plain(net.act_mean), plain(net.act_std)
@@ -91,13 +97,35 @@ class MeanPolicy:
         return [*layers[:-1], (w[:, :1].contiguous(), b[:1].contiguous())]  # (mean, log_std) → mean
 
     @staticmethod
+    def _sigmoid_form(layers: list, at: int = -1, row_bias: torch.Tensor | None = None) -> tuple[list, torch.Tensor | None]:
+        """``layers`` (linear, with tanh between) rewritten for sigmoids between, the same
+        function: with h = tanh(z) = 2s − 1, s = σ(2z), a layer after a hidden one takes s with
+        weights 2W and bias b − ΣW (its inputs' column sums), and a hidden layer's weights and
+        bias are doubled, so that its output is 2z. ``row_bias`` (rows of biases for layer
+        ``at``) is rewritten as that layer's bias is."""
+        last = len(layers) - 1
+        out = []
+        for i, (w, b) in enumerate(layers):
+            shift = w.sum(dim=0) if i > 0 else 0.0  # −1 of every input h, through W
+            w, b = (2.0 * w if i > 0 else w), b - shift
+            if i == at and row_bias is not None:
+                row_bias = row_bias - shift
+            if i < last:
+                w, b = 2.0 * w, 2.0 * b
+                if i == at and row_bias is not None:
+                    row_bias = 2.0 * row_bias
+            out.append((w.contiguous(), b.contiguous()))
+        return out, row_bias
+
+    @staticmethod
     def _run(layers: list, x: torch.Tensor, row_bias: torch.Tensor | None = None, at: int = -1) -> torch.Tensor:
-        """The mean output of linear layers with tanh between; layer ``at`` takes ``row_bias``."""
+        """The mean output of linear layers in :meth:`_sigmoid_form` (sigmoids between); layer
+        ``at`` takes ``row_bias``."""
         last = len(layers) - 1
         for i, (w, b) in enumerate(layers):
             x = torch.addmm(row_bias if i == at else b, x, w)
             if i < last:
-                x.tanh_()
+                x.sigmoid_()
         return x[:, 0]
 
     def __call__(self, features: np.ndarray, driver_index: np.ndarray | int | None = None) -> np.ndarray:
