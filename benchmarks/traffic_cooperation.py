@@ -8,7 +8,8 @@ Must show, in one run:
 
 1. A 5×5 city grid (``build_city_grid``: 4×4 blocks of 200 m, 2 lanes, traffic lights, 800
    random trips), every car learned (a Style BC model of the built-in styles): 0 teleports and
-   every trip arrives, as with SUMO's own IDM cars in the bare ``sumo``.
+   every trip arrives, as with SUMO's own IDM cars in the bare ``sumo``; on seed 0 before and after
+   the yielding fix, and on seeds 0–4 with the default (``city_seeds``).
 2. An on-ramp (``build_on_ramp``: 3,000 veh/h on a 2-lane motorway, 200 of them trucks, 500 veh/h
    from a ramp merging over a 300 m auxiliary lane), every vehicle learned (the NGSIM drivers'
    Style BC model with ``--model``, else the built-in styles'): emergency-braking warnings ≤
@@ -67,6 +68,24 @@ def city(work: Path, model: Path, *, trips: int = 800, seed: int = 0) -> dict:
     return result
 
 
+def city_seeds(work: Path, model: Path, *, trips: int = 800, seeds: tuple[int, ...] = (0, 1, 2, 3, 4)) -> dict:
+    """The city grid of :func:`city` on several seeds (its trips, SUMO's and simulate's), the
+    default simulate against SUMO's IDM cars: per seed and summed. One seed's teleport is a
+    rare event (1 in 4,000 trips before the urgent-change fix): more seeds say more."""
+    per_seed = {}
+    for seed in seeds:
+        cfg = build_city_grid(work / f"city_seed{seed}", blocks=4, block_length=200.0, lanes=2, trips_until=float(trips), period=1.0, seed=seed)
+        per_seed[seed] = {"idm_bare_sumo": bare_run(cfg, seed),
+                          "learned": simulate_run(cfg, model, work / f"city_seed{seed}_learned", cooperate=True, seed=seed)}
+    total = {side: {k: sum(r[side][k] for r in per_seed.values()) for k in ("trips", "teleports", "collisions", "emergency_braking_warnings")}
+             for side in ("idm_bare_sumo", "learned")}
+    total["learned"]["arrived"] = sum(r["learned"]["arrived"] for r in per_seed.values())
+    total["learned"]["inserted"] = sum(r["learned"]["inserted"] for r in per_seed.values())
+    ok = total["learned"]["teleports"] == 0 and total["learned"]["collisions"] == 0
+    ok = ok and total["learned"]["arrived"] == total["learned"]["inserted"] == total["idm_bare_sumo"]["trips"]
+    return {"seeds": list(seeds), "per_seed": per_seed, "total": total, "checks_pass": ok}
+
+
 def on_ramp(work: Path, model: Path, *, profiles: Path | None, reference_speed: float, seed: int = 0) -> dict:
     learned_cfg = build_on_ramp(work / "ramp", seed=seed)
     if profiles is not None:
@@ -84,8 +103,9 @@ def on_ramp(work: Path, model: Path, *, profiles: Path | None, reference_speed: 
 
 
 def run(out: Path, *, model: Path | None = None, profiles: Path | None = None, styles_model: Path | None = None, trips: int = 800,
-        seed: int = 0) -> dict:
-    """Both experiments; ``model``: the NGSIM drivers' Style BC (the on-ramp; else the built-in
+        seed: int = 0, city_seed_list: tuple[int, ...] = (0, 1, 2, 3, 4)) -> dict:
+    """Both experiments (the city grid on one seed before and after the fix, and on
+    ``city_seed_list`` with the default); ``model``: the NGSIM drivers' Style BC (the on-ramp; else the built-in
     styles'), ``profiles``: their calibrated profiles.xml, ``styles_model``: a model of the built-in
     styles (the city grid; trained here when not given)."""
     out = Path(out)
@@ -93,6 +113,7 @@ def run(out: Path, *, model: Path | None = None, profiles: Path | None = None, s
     if styles_model is None:
         _, styles_model = model_on_builtin_styles(out)
     results = {"city": city(out, styles_model, trips=trips, seed=seed)}
+    results["city_seeds"] = city_seeds(out, styles_model, trips=trips, seeds=city_seed_list)
     results["on_ramp"] = on_ramp(out, model or styles_model, profiles=profiles,
                                  reference_speed=NGSIM_REFERENCE_SPEED if model is not None else 30.0, seed=seed)
     (out / "cooperation.json").write_text(json.dumps(results, indent=2))
@@ -117,6 +138,10 @@ def main() -> None:
     t0 = time.perf_counter()
     results = run(args.out, model=args.model, profiles=args.profiles, styles_model=args.styles_model, trips=args.trips, seed=args.seed)
     for part, r in results.items():
+        if part == "city_seeds":
+            for side, name in (("idm_bare_sumo", "IDM, bare sumo"), ("learned", "all learned (default)")):
+                print(f"city, seeds {r['seeds']}: " + _line(name, r["total"][side]) + (f" → {'PASS' if r['checks_pass'] else 'FAIL'}" if side == "learned" else ""))
+            continue
         print(f"{part}: " + _line("IDM, bare sumo", r["idm_bare_sumo"]))
         for when in ("before", "after"):
             print(f"{part}: " + _line(f"all learned, {when} the fix", r[when]) + f" → {'PASS' if r[when]['checks_pass'] else 'FAIL'}")

@@ -644,6 +644,7 @@ def _loop(config, model, work, assignment, resolved, *, tracked, stream, record,
         interventions, shortfall = 0, 0.0  # vehicle-steps SUMO's safe speed lowered; Σ m/s it took off
         over_limit = controlled_steps = 0  # learned vehicle-steps above the lane's limit × speed factor; all
         yields = 0  # learned vehicle-steps slowed for SUMO's lane-change model (lane_change_yield)
+        assertive = 0  # learned vehicle-steps changing lanes urgently at SUMO's own assertiveness (assert_urgent_changes)
         spent = dict.fromkeys(("sumo_step", "read", "policy", "apply"), 0.0)  # s of the loop in each part
         while sim.running():
             clock = time.perf_counter()
@@ -722,6 +723,7 @@ def _loop(config, model, work, assignment, resolved, *, tracked, stream, record,
                         target, yielding = lane_change_yield(target, state.speed[rows], state.sumo_speed[rows], commanded[rows],
                                                              last_speed[rows] + tracked.accel[rows] * dt, tracked.decel[rows], dt)
                         yields += int(np.count_nonzero(yielding))
+                        assertive += sim.assert_urgent_changes(tracked.ids if len(rows) == len(tracked.ids) else list(compress(tracked.ids, control)), state.row[rows])
                     clock = time.perf_counter()
                     sim.command(tracked.ids if len(rows) == len(tracked.ids) else list(compress(tracked.ids, control)), target)
                     spent["apply"] += time.perf_counter() - clock
@@ -766,6 +768,7 @@ def _loop(config, model, work, assignment, resolved, *, tracked, stream, record,
             "envelope_interventions": interventions,
             "envelope_mean_shortfall": shortfall / interventions if interventions else 0.0,
             "lane_change_yield_steps": yields,
+            "urgent_lane_change_steps": assertive,
             # Whose lane changes: the model's head (learned), or SUMO's LC2013 for learned vehicles too.
             "learned_lane_changes": lane_rng is not None,
             "lane_changes_by_style": lane_log.by_style(model),

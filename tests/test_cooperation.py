@@ -77,3 +77,64 @@ def test_learned_drivers_yield_to_sumos_lane_change_wishes_at_a_merge(model_path
     assert info["learned"] == info["inserted"] > 30 and info["cooperate"]
     assert info["lane_change_yield_steps"] > 0
     assert info["collisions"] == 0
+
+
+def _lane_end_road(folder):
+    """A 2-lane street whose right lane ends at a junction (only the left one goes on), a dense
+    stream on the left lane, and one car ("changer") starting on the right lane 100 m before its end."""
+    from driverstyle.sim.network import _net, _sumocfg
+
+    folder.mkdir(parents=True)
+    _net(folder, "end", '    <node id="a" x="0" y="0"/>\n    <node id="b" x="300" y="0"/>\n    <node id="c" x="600" y="0"/>\n',
+         '    <edge id="in" from="a" to="b" numLanes="2" speed="13.89"/>\n    <edge id="out" from="b" to="c" numLanes="1" speed="13.89"/>\n',
+         '    <connection from="in" to="out" fromLane="1" toLane="0"/>\n')
+    (folder / "end.rou.xml").write_text(
+        '<routes>\n    <vType id="car" carFollowModel="IDM" accel="2.6" decel="4.5" tau="1.0" minGap="2.5" length="5" speedDev="0"/>\n'
+        '    <route id="r" edges="in out"/>\n'
+        '    <flow id="stream" type="car" route="r" begin="0" end="60" period="1.2" departLane="1" departSpeed="10" departPos="0"/>\n'
+        '    <vehicle id="changer" type="car" route="r" depart="30" departLane="0" departSpeed="8" departPos="200"/>\n</routes>\n')
+    return _sumocfg(folder / "end.sumocfg", net="end.net.xml", routes="end.rou.xml", step_length=0.1, end=120.0, outputs={})
+
+
+def test_an_urgent_blocked_lane_change_takes_sumos_own_assertiveness_until_it_is_done(tmp_path):
+    """Near its lane's end, a controlled car whose route needs the lane beside it and finds it
+    blocked changes at lcAssertive 1 (the gaps SUMO's cooperation opens), and goes back to
+    step / LANE_CHANGE_HEADWAY once it is not urgent any more; cars with nothing to change never do."""
+    import libsumo
+
+    from driverstyle.sim.network import LANE_CHANGE_HEADWAY
+
+    cfg = _lane_end_road(tmp_path / "road")
+    with NetworkSim(parse_sumocfg(cfg), tmp_path, seed=0) as sim:
+        scaled = f"{sim.dt / LANE_CHANGE_HEADWAY:.6g}"
+        ids: list[str] = []
+        urgent_steps, lanes = 0, set()
+        while sim.running():
+            departed, arrived = sim.step()
+            for vid in departed:
+                sim.subscribe(vid, sim.vehicle_type(vid), odometer=False)
+                sim.take_control(vid, sim.vehicle_type(vid))
+            ids = [v for v in ids if v not in arrived] + list(departed)
+            sim.read()
+            if not ids:
+                continue
+            state = sim.state(ids, np.full(len(ids), 2.5))
+            sim.command(ids, np.where(state.present, np.nan_to_num(state.sumo_speed, nan=0.0), 0.0))  # SUMO's own wishes
+            now = sim.assert_urgent_changes(ids, state.row)
+            urgent_steps += now
+            for vid in ids:
+                if not state.present[ids.index(vid)]:
+                    continue
+                value = libsumo.vehicle.getParameter(vid, "laneChangeModel.lcAssertive")
+                if vid != "changer":
+                    assert float(value) == float(scaled), (vid, sim.time, value)
+                else:
+                    lane = libsumo.vehicle.getLaneID(vid)
+                    lanes.add(lane)
+                    if now:
+                        assert float(value) == 1.0
+                    if lane == "out_0":  # changed and gone on: back to the scaled gaps
+                        assert float(value) == float(scaled)
+        assert urgent_steps > 0
+        assert "out_0" in lanes  # it got onto the lane that goes on
+    assert sim.teleports == 0

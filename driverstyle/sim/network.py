@@ -67,6 +67,12 @@ SUMO_DEFAULT_STEP = 1.0  # s, SUMO's step-length when the config gives none
 #: tenth of a second; lcAssertive = step / this headway scales the gaps it asks back up.
 LANE_CHANGE_HEADWAY = 1.0
 LEADER_LOOKAHEAD = 200.0  # m, leader search distance of the subscriptions (the table's GAP_RANGE)
+#: m, how far before its lane's end a learned vehicle's urgent strategic lane change takes the
+#: gaps SUMO's cooperation opens (:meth:`NetworkSim.assert_urgent_changes`).
+URGENT_LOOKAHEAD = 150.0
+# LC2013's lane-change state bits (TraCI's LCA_* constants): a change the route needs, made
+# urgent by the distance left, and blocked by a neighbour (leader or follower, either side).
+_LCA_STRATEGIC, _LCA_URGENT, _LCA_BLOCKED = 8, 256, 512 | 1024 | 2048 | 4096
 _EMERGENCY_BRAKING = re.compile(r"performs emergency braking")
 
 
@@ -263,6 +269,7 @@ class NetworkSim:
         self._length: dict[str, float] = {}  # m, per vehicle on the network
         self._odometer: set[str] = set()  # vehicles whose distance driven is read
         self._controlled: set[str] = set()  # vehicles handed to the controller (take_control)
+        self._assertive: set[str] = set()  # controlled vehicles at lcAssertive 1 (assert_urgent_changes)
         self._flat: list[str] = []
         self._row_of: dict[str, int] = {}
         self._speed_all = self._pos_all = self._length_all = np.zeros(0)
@@ -375,6 +382,7 @@ class NetworkSim:
             self._length.pop(vid, None)
             self._odometer.discard(vid)
             self._controlled.discard(vid)
+            self._assertive.discard(vid)
         self.running_max = max(self.running_max, self._running)
         self.vehicle_updates += self._running
         return departed, set(arrived)
@@ -533,6 +541,43 @@ class NetworkSim:
                 out[neighbour_gap_column(side, role)] = gaps[role]
                 out[neighbour_speed_column(side, role)] = rel[role]
         return out
+
+    def assert_urgent_changes(self, ids: list[str], rows: np.ndarray) -> int:
+        """Learned vehicles ``ids`` (at read rows ``rows``; −1: not on a lane) that must change
+        lanes soon take the gaps SUMO's cooperation opens: within :data:`URGENT_LOOKAHEAD` of its
+        lane's end, a vehicle whose route needs the lane beside it (LC2013's state after the last
+        step: strategic, urgent, blocked) changes at SUMO's own assertiveness (lcAssertive 1),
+        and at one step / :data:`LANE_CHANGE_HEADWAY` again once it is not. Returns how many
+        vehicles are at lcAssertive 1 now.
+
+        Why: LC2013 asks the neighbours of such a vehicle to make room (the follower falls back,
+        the changer drops behind its leader) only as far as the envelope's one-step secure gap,
+        while the gaps it demands of a learned changer are scaled up to a 1-s headway
+        (:meth:`take_control`). The two never meet: on the city grid a learned follower stayed a
+        metre behind a changer for 20 s, both stopped abreast before the light, and SUMO
+        teleported the changer ("waited too long (wrong lane)"). Making the follower drop back
+        further instead blocked junctions ("waited too long (yield)") where the pair stood at the
+        stop line. A driver whose turn is close accepts the short gap a yielding driver opens."""
+        on = rows >= 0
+        r = np.where(on, rows, 0)
+        code = self._code_all[r] if len(self._code_all) else np.zeros(len(ids), dtype=np.int64)
+        near = on & ~self._internal[code] & (self._lane_length[code] - self._pos_all[r] < URGENT_LOOKAHEAD) if len(code) else on
+        state, set_parameter = self._lib.vehicle.getLaneChangeState, self._lib.vehicle.setParameter
+        urgent = set()
+        for i in np.flatnonzero(near).tolist():
+            vid = ids[i]
+            for direction in (+1, -1):
+                bits = state(vid, direction)[0]
+                if bits & _LCA_STRATEGIC and bits & _LCA_URGENT and bits & _LCA_BLOCKED:
+                    urgent.add(vid)
+                    break
+        for vid in urgent - self._assertive:
+            set_parameter(vid, "laneChangeModel.lcAssertive", "1")
+        for vid in self._assertive - urgent:
+            if vid in self._controlled:
+                set_parameter(vid, "laneChangeModel.lcAssertive", f"{self.dt / LANE_CHANGE_HEADWAY:.6g}")
+        self._assertive = urgent
+        return len(urgent)
 
     def _min_gap(self, vid: str) -> float:
         return self.type_value(self._lib.vehicle.getTypeID(vid), "MinGap")
