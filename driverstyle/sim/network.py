@@ -559,9 +559,11 @@ class NetworkSim:
         further instead blocked junctions ("waited too long (yield)") where the pair stood at the
         stop line. A driver whose turn is close accepts the short gap a yielding driver opens."""
         on = rows >= 0
-        r = np.where(on, rows, 0)
-        code = self._code_all[r] if len(self._code_all) else np.zeros(len(ids), dtype=np.int64)
-        near = on & ~self._internal[code] & (self._lane_length[code] - self._pos_all[r] < URGENT_LOOKAHEAD) if len(code) else on
+        near = np.zeros(len(ids), dtype=bool)
+        if on.any():  # (nobody on a lane: all teleporting)
+            r = np.where(on, rows, 0)
+            code = self._code_all[r]
+            near = on & ~self._internal[code] & (self._lane_length[code] - self._pos_all[r] < URGENT_LOOKAHEAD)
         state, set_parameter = self._lib.vehicle.getLaneChangeState, self._lib.vehicle.setParameter
         urgent = set()
         for i in np.flatnonzero(near).tolist():
