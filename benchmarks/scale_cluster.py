@@ -57,7 +57,10 @@ def replicate(table: pd.DataFrame, drivers: int) -> pd.DataFrame:
 
 def join_pairs(table: pd.DataFrame, join: int) -> pd.DataFrame:
     """Long recordings: every ``join`` consecutive NGSIM pairs become one driver's one episode,
-    each pair's rows following the previous pair's in time (a new leader at each join)."""
+    each pair's rows following the previous pair's in time (a new leader at each join). The
+    platoon columns go (``vehicle_id``, ``leader_id``, ``recording``: one car per episode, and
+    the joined clock is no recording's own)."""
+    table = table.drop(columns=[c for c in ("vehicle_id", "leader_id", "recording") if c in table.columns])
     frames = []
     for i, (_, ep) in enumerate(table.groupby("episode_id", sort=True)):
         frames.append((i // join, ep.sort_values("t")))
