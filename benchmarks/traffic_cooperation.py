@@ -68,12 +68,17 @@ def city(work: Path, model: Path, *, trips: int = 800, seed: int = 0) -> dict:
     return result
 
 
-def city_seeds(work: Path, model: Path, *, trips: int = 800, seeds: tuple[int, ...] = (0, 1, 2, 3, 4)) -> dict:
+def city_seeds(work: Path, model: Path, *, trips: int = 800, seeds: tuple[int, ...] = (0, 1, 2, 3, 4),
+               known: dict[int, dict] | None = None) -> dict:
     """The city grid of :func:`city` on several seeds (its trips, SUMO's and simulate's), the
     default simulate against SUMO's IDM cars: per seed and summed. One seed's teleport is a
-    rare event (1 in 4,000 trips before the urgent-change fix): more seeds say more."""
+    rare event (1 in 4,000 trips before the urgent-change fix): more seeds say more. ``known``:
+    seeds already run (``{"idm_bare_sumo": ..., "learned": ...}``), not run again."""
     per_seed = {}
     for seed in seeds:
+        if known and seed in known:
+            per_seed[seed] = known[seed]
+            continue
         cfg = build_city_grid(work / f"city_seed{seed}", blocks=4, block_length=200.0, lanes=2, trips_until=float(trips), period=1.0, seed=seed)
         per_seed[seed] = {"idm_bare_sumo": bare_run(cfg, seed),
                           "learned": simulate_run(cfg, model, work / f"city_seed{seed}_learned", cooperate=True, seed=seed)}
@@ -113,7 +118,8 @@ def run(out: Path, *, model: Path | None = None, profiles: Path | None = None, s
     if styles_model is None:
         _, styles_model = model_on_builtin_styles(out)
     results = {"city": city(out, styles_model, trips=trips, seed=seed)}
-    results["city_seeds"] = city_seeds(out, styles_model, trips=trips, seeds=city_seed_list)
+    done = {seed: {"idm_bare_sumo": results["city"]["idm_bare_sumo"], "learned": results["city"]["after"]}}  # the default, run above
+    results["city_seeds"] = city_seeds(out, styles_model, trips=trips, seeds=city_seed_list, known=done)
     results["on_ramp"] = on_ramp(out, model or styles_model, profiles=profiles,
                                  reference_speed=NGSIM_REFERENCE_SPEED if model is not None else 30.0, seed=seed)
     (out / "cooperation.json").write_text(json.dumps(results, indent=2))

@@ -709,6 +709,7 @@ def _loop(config, model, work, assignment, resolved, *, tracked, stream, record,
                 control = tracked.learned & state.present
                 if control.any():
                     rows = np.flatnonzero(control)
+                    controlled_ids = tracked.ids if len(rows) == len(tracked.ids) else list(compress(tracked.ids, control))
                     k = transfer_scale(state.allowed_speed[rows], reference_speed)
                     if history:
                         feats = policy_features(tracked.hist["speed"][rows], tracked.hist["gap"][rows], tracked.hist["leader"][rows], k)
@@ -723,9 +724,9 @@ def _loop(config, model, work, assignment, resolved, *, tracked, stream, record,
                         target, yielding = lane_change_yield(target, state.speed[rows], state.sumo_speed[rows], commanded[rows],
                                                              last_speed[rows] + tracked.accel[rows] * dt, tracked.decel[rows], dt)
                         yields += int(np.count_nonzero(yielding))
-                        assertive += sim.assert_urgent_changes(tracked.ids if len(rows) == len(tracked.ids) else list(compress(tracked.ids, control)), state.row[rows])
+                        assertive += sim.assert_urgent_changes(controlled_ids, state.row[rows])
                     clock = time.perf_counter()
-                    sim.command(tracked.ids if len(rows) == len(tracked.ids) else list(compress(tracked.ids, control)), target)
+                    sim.command(controlled_ids, target)
                     spent["apply"] += time.perf_counter() - clock
                     tracked.commanded[rows] = target
                     lane_log.moved(tracked, state, rows, dt)

@@ -122,8 +122,8 @@ def test_an_urgent_blocked_lane_change_takes_sumos_own_assertiveness_until_it_is
             sim.command(ids, np.where(state.present, np.nan_to_num(state.sumo_speed, nan=0.0), 0.0))  # SUMO's own wishes
             now = sim.assert_urgent_changes(ids, state.row)
             urgent_steps += now
-            for vid in ids:
-                if not state.present[ids.index(vid)]:
+            for vid, present in zip(ids, state.present):
+                if not present:
                     continue
                 value = libsumo.vehicle.getParameter(vid, "laneChangeModel.lcAssertive")
                 if vid != "changer":

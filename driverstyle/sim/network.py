@@ -270,6 +270,7 @@ class NetworkSim:
         self._odometer: set[str] = set()  # vehicles whose distance driven is read
         self._controlled: set[str] = set()  # vehicles handed to the controller (take_control)
         self._assertive: set[str] = set()  # controlled vehicles at lcAssertive 1 (assert_urgent_changes)
+        self._lc_assertive = f"{self.dt / LANE_CHANGE_HEADWAY:.6g}"  # a controlled vehicle's lcAssertive (take_control)
         self._flat: list[str] = []
         self._row_of: dict[str, int] = {}
         self._speed_all = self._pos_all = self._length_all = np.zeros(0)
@@ -340,7 +341,7 @@ class NetworkSim:
         self._controlled.add(vid)
         lib.vehicle.setSpeedMode(vid, self.speed_mode)
         # A vType copy does not carry lane-change parameters: set on the vehicle.
-        lib.vehicle.setParameter(vid, "laneChangeModel.lcAssertive", f"{self.dt / LANE_CHANGE_HEADWAY:.6g}")
+        lib.vehicle.setParameter(vid, "laneChangeModel.lcAssertive", self._lc_assertive)
         if learned_lane_changes:
             lib.vehicle.setLaneChangeMode(vid, LANE_CHANGE_MODE_LEARNED)
 
@@ -577,7 +578,7 @@ class NetworkSim:
             set_parameter(vid, "laneChangeModel.lcAssertive", "1")
         for vid in self._assertive - urgent:
             if vid in self._controlled:
-                set_parameter(vid, "laneChangeModel.lcAssertive", f"{self.dt / LANE_CHANGE_HEADWAY:.6g}")
+                set_parameter(vid, "laneChangeModel.lcAssertive", self._lc_assertive)
         self._assertive = urgent
         return len(urgent)
 
