@@ -8,7 +8,7 @@ already trained ``--model``), then runs ``crosscheck --scenario lane_changing`` 
 1000, other seeds than the demonstrations'), from the same seeded initial conditions and the
 same lane-change draws in SUMO and in highway-env (its LANE_LEFT / LANE_RIGHT meta-actions), each
 decision first judged by MOBIL's safety criterion in the controller
-(``driverstyle.sim.mobil.safe_lane_requests``), then by each simulator's check of SUMO's learned
+(``driverstyle.lane_safety.safe_lane_requests``), then by each simulator's check of SUMO's learned
 lane-change mode (``driverstyle.sim.highway.lane_change_is_safe`` in highway-env), native mode (highway-env's own traffic,
 kinematics and neighbour search) and the matched control.
 

@@ -8,10 +8,14 @@ train), trains Style BC (and BC) per setting, and prints on the validation episo
 - ``rate``: the expected lane changes per km, Σ_rows (1 − p_keep) over the km driven, per style,
   against the experts' recorded rate on the same episodes;
 - ``lift``: the mean change probability on the rows where the expert started a change over the
-  mean on the other rows (how well the head tells the moments apart; 1 is blind).
+  mean on the other rows (how well the head tells the moments apart; 1 is blind);
+- ``after the rule``: the expected rate once MOBIL's safety criterion has dropped the changes it
+  refuses (``lane_safety.safe_sides``, as every adapter does in closed loop): what a driver can
+  keep of its learned rate. With ``TrainConfig.lane_safety`` the head never offers them.
 
     python benchmarks/lane_head_validation.py TABLE.parquet [--powers 0 0.5 1] [--prior none|idm]
                                               [--epochs N] [--seed 0] [--algo stylebc|bc]
+                                              [--lane-safety on off]
 """
 
 from __future__ import annotations
@@ -25,7 +29,9 @@ import numpy as np
 import pandas as pd
 
 from driverstyle.lanes import lane_change_stats
-from driverstyle.learn.observation import episode_codes, features_from_table, lane_features_from_table, lane_labels_from_table
+from driverstyle.learn.observation import (
+    episode_codes, features_from_table, lane_features_from_table, lane_labels_from_table, safe_lane_sides,
+)
 from driverstyle.learn.recipe import default_config
 from driverstyle.learn.train import train
 from driverstyle.table import read_table
@@ -42,7 +48,10 @@ def split_by_episode(table: pd.DataFrame) -> tuple[pd.DataFrame, pd.DataFrame]:
 def head_figures(model, val: pd.DataFrame) -> dict:
     """Open-loop figures of the head on ``val`` (see the module docstring)."""
     index = model.lookup(val["driver_id"].astype(str)) if model.uses_styles else None
-    probs = model.lane_change_probs(features_from_table(val, history=model.config.history), lane_features_from_table(val), index)
+    features, lanes = features_from_table(val, history=model.config.history), lane_features_from_table(val)
+    probs = model.lane_change_probs(features, lanes, index)
+    safe = safe_lane_sides(lanes, features[:, 0])
+    kept = probs[:, 1] * safe[:, 0] + probs[:, 2] * safe[:, 1]  # left, right: what the rule lets through
     labels = lane_labels_from_table(val)
     nll = float(-np.log(np.maximum(probs[np.arange(len(val)), labels], 1e-12)).mean())
     change = 1.0 - probs[:, 0]
@@ -52,7 +61,7 @@ def head_figures(model, val: pd.DataFrame) -> dict:
     rates = {}
     for style, r in stats.items():
         rows = (val["style"].astype(str) == style).to_numpy()
-        rates[style] = (float(change[rows].sum()) / r["km"], r["per_km"])
+        rates[style] = (float(change[rows].sum()) / r["km"], r["per_km"], float(kept[rows].sum()) / r["km"])
     return {"nll": nll, "lift": lift, "rates": rates}
 
 
@@ -64,19 +73,22 @@ def main() -> int:
     ap.add_argument("--epochs", type=int, default=None)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--algo", default="stylebc")
+    ap.add_argument("--lane-safety", nargs="+", choices=["on", "off"], default=["on"], help="TrainConfig.lane_safety settings to compare")
     args = ap.parse_args()
     table = read_table(args.table)
     fit, val = split_by_episode(table)
     given = {k: v for k, v in (("prior", args.prior), ("epochs", args.epochs), ("seed", args.seed)) if v is not None}
     base = default_config(fit, algo=args.algo, **given)
     print(f"{args.table}: {len(fit)} training rows, {len(val)} validation rows; {args.algo}, prior {base.prior}, {base.epochs} epochs, seed {args.seed}")
-    for power in args.powers:
-        start = time.perf_counter()
-        model = train(fit, algo=args.algo, config=replace(base, lane_class_power=power, lane_changes=True), progress=False)
-        f = head_figures(model, val)
-        rates = "  ".join(f"{s} {p:.2f}/{e:.2f}" for s, (p, e) in sorted(f["rates"].items()))
-        print(f"power {power:g}: nll {1000 * f['nll']:.2f} mnats/row, lift {f['lift']:.1f}, per km learned/expert: {rates} "
-              f"({time.perf_counter() - start:.0f} s)", flush=True)
+    for safety in args.lane_safety:
+        for power in args.powers:
+            start = time.perf_counter()
+            config = replace(base, lane_class_power=power, lane_changes=True, lane_safety=safety == "on")
+            model = train(fit, algo=args.algo, config=config, progress=False)
+            f = head_figures(model, val)
+            rates = "  ".join(f"{s} {p:.2f}/{e:.2f} (after the rule {k:.2f})" for s, (p, e, k) in sorted(f["rates"].items()))
+            print(f"lane_safety {safety}, power {power:g}: nll {1000 * f['nll']:.2f} mnats/row, lift {f['lift']:.1f}, "
+                  f"per km learned/expert: {rates} ({time.perf_counter() - start:.0f} s)", flush=True)
     return 0
 
 

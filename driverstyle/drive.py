@@ -21,7 +21,7 @@ from driverstyle.learn.inference import MeanPolicy, one_thread
 from driverstyle.learn.observation import LANE_INPUT_COLUMNS, features_from_arrays, lane_features_from_arrays
 from driverstyle.scenario import DEFAULT_SCENARIO, EpisodeSpec, load_scenario
 from driverstyle.sim.base import FollowerState, run_episode
-from driverstyle.sim.mobil import safe_lane_requests
+from driverstyle.lane_safety import safe_lane_requests
 from driverstyle.sim.sumo import SumoSim
 from driverstyle.types import POLICY_VTYPE_IDM, DriverstyleError, IDMParams, UnknownDriverError
 

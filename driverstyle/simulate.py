@@ -315,11 +315,11 @@ def learned_lane_changes(model, sim, tracked, state, rows: np.ndarray, features:
     world (gaps and relative speeds × ``k``, the speed-limit transfer). The draw
     (:meth:`StyleBCModel.decide_lane_changes`) is one per step, at the model's dt, as the head's
     probabilities are per step. A decision is asked of SUMO only where MOBIL's safety criterion
-    holds (:func:`~driverstyle.sim.mobil.safe_lane_requests`); SUMO executes it where it causes no
+    holds (:func:`~driverstyle.lane_safety.safe_lane_requests`); SUMO executes it where it causes no
     immediate collision (:data:`~driverstyle.sim.sumo.LANE_CHANGE_MODE_LEARNED`), and keeps the
     strategic changes a route needs; the vehicles' speeds stay the policy's."""
     from driverstyle.learn.observation import LANE_INPUT_COLUMNS, lane_features_from_arrays
-    from driverstyle.sim.mobil import safe_lane_requests
+    from driverstyle.lane_safety import safe_lane_requests
     from driverstyle.types import LANE_SIDES, lane_exists_column
 
     ids = [tracked.ids[i] for i in rows.tolist()]

@@ -78,7 +78,7 @@ def test_a_request_into_a_blocked_lane_is_refused(lane_changing, sim_class, bloc
     afterwards. The car alongside is refused by the adapter (held 1 s, dropped); the fast follower,
     where the adapter checks only immediate collisions (SUMO's learned mode today), by MOBIL's
     safety criterion in the controller, before any request (as drive's controller does)."""
-    from driverstyle.sim.mobil import safe_lane_requests
+    from driverstyle.lane_safety import safe_lane_requests
 
     plan = _Requests(lambda t: 1 if t < 0.5 else (-1 if 2.0 <= t < 2.2 else 0))
     by_controller = blocker[0] == "fast follower" and not SUMO_CHECKS_SAFE_GAPS

@@ -72,6 +72,35 @@ def test_stylebc_learns_the_head_and_the_style_vector_carries_the_rate(recording
         stylebc.episode_errors(recording.drop(columns="left_leader_gap"))
 
 
+def test_the_head_offers_only_changes_the_safety_rule_passes(recording, stylebc):
+    """TrainConfig.lane_safety: the head learns and draws among the sides MOBIL's safety criterion
+    leaves open (the rule every adapter applies after it), so none of its probability is spent on
+    changes the rule would drop; off, it offers them. safe_lane_sides is that rule on the head's
+    inputs: it keeps exactly the requests safe_lane_requests keeps on the table's own columns."""
+    from driverstyle.learn.networks import labels_under_rule
+    from driverstyle.learn.observation import safe_lane_sides
+    from driverstyle.lane_safety import safe_lane_requests
+
+    features, lanes = _inputs(recording)
+    safe = safe_lane_sides(lanes, features[:, 0])
+    columns = {c: recording[c].to_numpy(dtype=float) for c in LANE_INPUT_COLUMNS}
+    for k, sign in ((0, 1), (1, -1)):
+        asked = np.full(len(recording), sign)
+        np.testing.assert_array_equal(safe_lane_requests(asked, columns, recording["speed"].to_numpy()) != 0, safe[:, k])
+    assert 0.05 < safe[lanes[:, -2] > 0.5, 0].mean() < 0.95, "the recording must hold safe and unsafe moments on the left"
+    index = stylebc.lookup(recording["driver_id"])
+    assert stylebc.config.lane_safety
+    probs = stylebc.lane_change_probs(features, lanes, index)
+    assert (probs[~safe[:, 0], 1] == 0).all() and (probs[~safe[:, 1], 2] == 0).all()
+    assert (probs[safe[:, 0], 1] > 0).all()
+    off = train(recording, config=TrainConfig(**SMALL, lane_safety=False), progress=False)
+    assert (off.lane_change_probs(features, lanes, index)[~safe[:, 0], 1] > 0).any()
+    # A recorded change the rule refuses reads as keep in training: no controller under the rule can make it.
+    labels = np.array([1, 2, 1, 0])
+    rule = np.array([[True, False], [True, False], [False, True], [False, False]])
+    assert labels_under_rule(labels, rule).tolist() == [1, 0, 0, 0] and labels_under_rule(labels, None) is labels
+
+
 def test_decisions_are_seeded_draws_of_the_probabilities(recording, stylebc):
     features, lanes = _inputs(recording)
     index = stylebc.lookup(recording["driver_id"])
@@ -184,7 +213,7 @@ def test_safe_lane_requests_keep_safe_gaps_and_refuse_short_ones():
     """MOBIL's safety criterion on the lane-change columns: a change in front of a fast close
     follower, behind a close slower leader, alongside a car or into a missing lane is dropped; one
     into open room is kept."""
-    from driverstyle.sim.mobil import MAX_BRAKING_IMPOSED, REFERENCE_IDM, safe_lane_requests
+    from driverstyle.lane_safety import MAX_BRAKING_IMPOSED, REFERENCE_IDM, safe_lane_requests
     from driverstyle.types import lane_exists_column, neighbour_gap_column, neighbour_speed_column
 
     n = 6

@@ -80,6 +80,11 @@ class TrainConfig:
     # weights reproduce both styles' rates best with either prior, at a slightly worse NLL
     # (which the few validation changes, ~10, make noisy). The rate is what a driver must keep.
     lane_class_power: float = 1.0
+    # The head's left/right classes closed where MOBIL's safety criterion refuses the change (the
+    # rule every adapter applies to a learned decision, lane_safety.safe_sides), in training and at
+    # inference; the recorded class stays open. Without it the head spreads probability over
+    # unsafe moments it cannot tell from safe ones, which the rule then drops in closed loop.
+    lane_safety: bool = True
     log_std_min: float = -5.0  # clamp of the policy's log standard deviation, normalised accel units
     log_std_max: float = 2.0
     seed: int = 0  # seeds initialisation, shuffling and the warm-up's probes
@@ -107,6 +112,8 @@ class TrainConfig:
             bad.append(f"lane_changes={self.lane_changes!r} (choose None, True or False)")
         if isinstance(self.lane_class_power, bool) or not isinstance(self.lane_class_power, (int, float)) or not 0.0 <= self.lane_class_power <= 2.0:
             bad.append(f"lane_class_power={self.lane_class_power!r} (must be in [0, 2])")
+        if not isinstance(self.lane_safety, bool):
+            bad.append(f"lane_safety={self.lane_safety!r} (choose True or False)")
         if not self.log_std_min < self.log_std_max:
             bad.append(f"log_std range [{self.log_std_min}, {self.log_std_max}]")
         if bad:

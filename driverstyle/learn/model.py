@@ -25,6 +25,7 @@ from driverstyle.learn.networks import (  # noqa: F401 - re-exported
 )
 from driverstyle.learn.observation import (
     FEATURE_NAMES, LANE_CLASSES, LANE_INPUT_COLUMNS, episode_codes, features_from_table, lane_features_from_table, lane_labels_from_table,
+    safe_lane_sides,
 )
 from driverstyle.types import DriverstyleError, UnknownDriverError
 
@@ -183,7 +184,7 @@ class StyleBCModel:
         with torch.no_grad():
             x = net.normalise_obs(torch.from_numpy(obs))
             lane_raw = torch.from_numpy(raw)
-            lane_x, mask = net.normalise_lane(lane_raw), lane_mask(lane_raw)
+            lane_x, mask = net.normalise_lane(lane_raw), lane_mask(lane_raw, safe=self._safe_sides(raw, obs))
             probs = lane_log_probs(net.target.lane_logits(net.target.shared(x), lane_x), mask, net.lane_log_weights).exp()
             if rows is not None and net.style is not None and (weights > 0).any():
                 c = net.style_table(rows)
@@ -202,6 +203,10 @@ class StyleBCModel:
         u = rng.random(len(probs))
         choice = (u[:, None] >= np.cumsum(probs, axis=1)).sum(axis=1).clip(max=len(LANE_CLASSES) - 1)
         return np.asarray(LANE_CLASSES, dtype=np.int64)[choice]
+
+    def _safe_sides(self, lane_raw: np.ndarray, obs: np.ndarray) -> torch.Tensor | None:
+        """The sides the head may choose by :attr:`TrainConfig.lane_safety` (None: every side whose lane exists)."""
+        return torch.from_numpy(safe_lane_sides(lane_raw, obs[:, 0])) if self.config.lane_safety else None
 
     def observations(self, features) -> np.ndarray:
         """``features`` as the float32 (n, n_features) array the policy takes (one row: one vehicle)."""
@@ -236,13 +241,15 @@ class StyleBCModel:
         codes, keys = episode_codes(table)
         accel = table["accel"].to_numpy(dtype=np.float32)
         known = np.isfinite(accel)
-        obs = self.net.normalise_obs(torch.as_tensor(features_from_table(table, history=self.config.history)[known]))
+        obs_raw = features_from_table(table, history=self.config.history)[known]
+        obs = self.net.normalise_obs(torch.as_tensor(obs_raw))
         act = (torch.as_tensor(accel[known]) - self.net.act_mean) / self.net.act_std
         lane = None
         if self.has_lane_head:  # the joint likelihood, as in training (the table must carry the lane-change columns)
             raw = torch.as_tensor(lane_features_from_table(table)[known])
             labels = torch.as_tensor(lane_labels_from_table(table)[known])
-            lane = LaneRows(x=self.net.normalise_lane(raw), labels=labels, mask=lane_mask(raw, labels), log_weights=self.net.lane_log_weights)
+            lane = LaneRows(x=self.net.normalise_lane(raw), labels=labels, mask=lane_mask(raw, labels, self._safe_sides(raw.numpy(), obs_raw)),
+                            log_weights=self.net.lane_log_weights)
         errors = style_errors(self.net.style, self.net.style_table.weight, obs, act, torch.as_tensor(codes[known]), len(keys), metric=metric, lane=lane)
         # Back to physical units: log-density gains log(act_std), squared error scales by act_std².
         errors = errors + torch.log(self.net.act_std) if metric == "nll" else errors * self.net.act_std**2

@@ -91,6 +91,28 @@ def lane_features_from_arrays(neighbours: np.ndarray) -> np.ndarray:
     return out.astype(np.float32)
 
 
+def safe_lane_sides(lane_raw: np.ndarray, speed: np.ndarray) -> np.ndarray:
+    """bool ``(n, 2)``, left then right: whether a change to that side passes MOBIL's safety
+    criterion (:func:`driverstyle.lane_safety.safe_sides`, the rule every adapter applies to a
+    learned decision) on the head's inputs ``lane_raw`` (:func:`lane_features_from_arrays`: a
+    200-m gap is no neighbour) at ``speed`` (m/s)."""
+    from driverstyle.lane_safety import safe_sides
+
+    raw = np.asarray(lane_raw, dtype=np.float64)
+    columns = {}
+    for k, name in enumerate(LANE_INPUT_COLUMNS):
+        values = raw[:, k]
+        if name.endswith("_gap"):
+            values = np.where(values >= GAP_RANGE, np.nan, values)  # the head's "none"
+        columns[name] = values
+    for side in LANE_SIDES:  # a neighbour's speed is NaN where it is absent
+        for role in NEIGHBOUR_ROLES:
+            gap = columns[neighbour_gap_column(side, role)]
+            columns[neighbour_speed_column(side, role)] = np.where(np.isnan(gap), np.nan, columns[neighbour_speed_column(side, role)])
+    safe = safe_sides(columns, speed)
+    return np.column_stack([safe[side] for side in LANE_SIDES])
+
+
 def lane_features_from_table(table: pd.DataFrame) -> np.ndarray:
     """The lane-change head's inputs for every row of ``table`` (:func:`lane_features_from_arrays`);
     raises :class:`TableError` naming the missing columns."""

@@ -32,9 +32,9 @@ from tqdm.auto import tqdm
 
 from driverstyle.desired_speed import table_reference_speed
 from driverstyle.learn.model import ALGOS, TABLE_ALGOS, StyleBCModel, StyleBCNet, TrainConfig, beta_nll, style_errors
-from driverstyle.learn.networks import LaneRows, lane_loss, lane_mask
+from driverstyle.learn.networks import LaneRows, labels_under_rule, lane_loss, lane_mask
 from driverstyle.learn.observation import (
-    episode_codes, features_from_table, has_lane_changes, lane_features_from_table, lane_labels_from_table,
+    episode_codes, features_from_table, has_lane_changes, lane_features_from_table, lane_labels_from_table, safe_lane_sides,
 )
 from driverstyle.table import table_sha256
 from driverstyle.types import IDM_COLUMNS, DriverstyleError
@@ -113,12 +113,15 @@ class StyleBCTrainer:
         net.set_normalisation(data.obs, data.act)
         lane = None
         if data.lane_obs is not None:
-            net.set_lane_normalisation(data.lane_obs, data.lane_labels, config.lane_class_power)
+            safe = safe_lane_sides(data.lane_obs, data.obs[:, 0]) if config.lane_safety else None
+            lane_labels = labels_under_rule(data.lane_labels, safe)
+            net.set_lane_normalisation(data.lane_obs, lane_labels, config.lane_class_power)
         net.to(device)
         if data.lane_obs is not None:
             raw = torch.as_tensor(data.lane_obs, device=device)
-            labels = torch.as_tensor(data.lane_labels, device=device)
-            lane = LaneRows(x=net.normalise_lane(raw), labels=labels, mask=lane_mask(raw, labels), log_weights=net.lane_log_weights)
+            labels = torch.as_tensor(lane_labels, device=device)
+            mask = lane_mask(raw, labels, None if safe is None else torch.as_tensor(safe, device=device))
+            lane = LaneRows(x=net.normalise_lane(raw), labels=labels, mask=mask, log_weights=net.lane_log_weights)
         codes = torch.as_tensor(data.episode_codes, device=device)
         return cls(
             net=net,

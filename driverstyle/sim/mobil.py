@@ -23,14 +23,6 @@ import numpy as np
 from driverstyle.idm import idm_accel
 from driverstyle.scenario import MobilParams
 from driverstyle.sim.base import LaneIndex, TrafficState
-from driverstyle.types import lane_exists_column, neighbour_gap_column, neighbour_speed_column
-
-#: The IDM that judges a learned lane change's safety (:func:`safe_lane_requests`), whose real
-#: neighbours' models are unknown to the controller: the ``lane_changing`` scenario's background
-#: drivers, whose braking the MOBIL experts' own safety criterion weighed.
-REFERENCE_IDM = dict(accel=1.5, decel=2.5, tau=1.5, min_gap=2.5, delta=4.0)  # m/s², m/s², s, m, -
-#: b_safe, m/s²: the braking a learned lane change may impose (MOBIL's and the experts' 2 m/s²).
-MAX_BRAKING_IMPOSED = 2.0
 
 
 def _accel(state: TrafficState, who: np.ndarray, front: np.ndarray) -> np.ndarray:
@@ -121,45 +113,3 @@ def _mobil_round(
         best_lane = np.where(ok, new_lane, best_lane)
     change = best_lane >= 0
     return candidates[change], best_lane[change], best_gain[change]
-
-
-
-def _imposed_braking(speed: np.ndarray, gap: np.ndarray, leader_speed: np.ndarray) -> np.ndarray:
-    """The braking (m/s², ≥ 0) :data:`REFERENCE_IDM`'s interaction term asks of a driver at
-    ``speed`` behind a leader at ``leader_speed`` ``gap`` m ahead (NaN gap: none, 0): a·(s*/s)²,
-    MOBIL's "imposed" deceleration without the free-road term, which a lane change leaves as it was."""
-    p = REFERENCE_IDM
-    dv = speed - leader_speed
-    s_star = p["min_gap"] + np.maximum(0.0, speed * p["tau"] + speed * dv / (2.0 * np.sqrt(p["accel"] * p["decel"])))
-    with np.errstate(invalid="ignore", divide="ignore"):
-        braking = p["accel"] * (s_star / np.maximum(gap, 1e-3)) ** 2
-    return np.where(np.isnan(gap), 0.0, braking)
-
-
-def safe_lane_requests(directions: np.ndarray, neighbours: dict[str, np.ndarray], speed: np.ndarray, *,
-                       max_braking_imposed: float = MAX_BRAKING_IMPOSED) -> np.ndarray:
-    """``directions`` (+1 left, −1 right, 0 keep; one per vehicle) with the unsafe requests set to
-    0: MOBIL's safety criterion, the one the experts' decisions obeyed, on the lane-change columns
-    ``neighbours`` (:mod:`driverstyle.lanes`' conventions; NaN: no neighbour) and the vehicles'
-    ``speed`` (m/s). A request is kept where the target lane exists, neither its leader nor its
-    follower overlaps the vehicle (gaps > 0), and neither the new follower behind the vehicle nor
-    the vehicle behind its new leader would have to brake harder than ``max_braking_imposed``
-    (m/s², by :data:`REFERENCE_IDM`). Every adapter applies learned decisions through this one
-    rule, and the simulator's own check (no immediate collision) on top."""
-    directions = np.asarray(directions, dtype=np.int64)
-    speed = np.nan_to_num(np.asarray(speed, dtype=float))
-    out = directions.copy()
-    for side, sign in (("left", 1), ("right", -1)):
-        asked = directions == sign
-        if not asked.any():
-            continue
-        lead_gap, lag_gap = neighbours[neighbour_gap_column(side, "leader")], neighbours[neighbour_gap_column(side, "follower")]
-        lead_speed = speed + neighbours[neighbour_speed_column(side, "leader")]
-        lag_speed = speed + neighbours[neighbour_speed_column(side, "follower")]
-        with np.errstate(invalid="ignore"):
-            room = ~(lead_gap <= 0) & ~(lag_gap <= 0)  # NaN (no neighbour) is room
-        safe = (room & np.asarray(neighbours[lane_exists_column(side)], dtype=bool)
-                & (_imposed_braking(lag_speed, lag_gap, speed) <= max_braking_imposed)
-                & (_imposed_braking(speed, lead_gap, lead_speed) <= max_braking_imposed))
-        out[asked & ~safe] = 0
-    return out

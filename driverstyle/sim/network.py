@@ -350,7 +350,7 @@ class NetworkSim:
         vehicles under :meth:`take_control` with ``learned_lane_changes``: each is executed
         within :data:`~driverstyle.sim.base.LANE_CHANGE_HOLD` s where it causes no immediate
         collision (the gaps it needs are the caller's to judge first:
-        :func:`~driverstyle.sim.mobil.safe_lane_requests`)."""
+        :func:`~driverstyle.lane_safety.safe_lane_requests`)."""
         change = self._lib.vehicle.changeLaneRelative
         for i in np.flatnonzero(directions).tolist():
             change(ids[i], int(np.sign(directions[i])), LANE_CHANGE_HOLD)

@@ -39,7 +39,7 @@ LANE_CHANGE_MODE_TRACI_ONLY = 0b01_00_00_00_00
 # 01, to follow its route, where they do not conflict with a request), none for speed gain,
 # cooperation or keeping right (the learned decisions are those), and a requested change only
 # where it causes no immediate collision (bits 8-9 = 01). The gaps a request needs are judged
-# before it is made, by MOBIL's safety criterion (driverstyle.sim.mobil.safe_lane_requests), the
+# before it is made, by MOBIL's safety criterion (driverstyle.lane_safety.safe_lane_requests), the
 # one the experts obeyed: LC2013's own gap check (bits 8-9 = 11) asks gaps scaled by 1/lcAssertive
 # and refused 97 % of the learned requests in simulate (6 of 214 executed on a free 3-lane highway).
 LANE_CHANGE_MODE_LEARNED = 0b01_00_00_00_01
@@ -415,7 +415,7 @@ class SumoSim(Simulator):
         """Learned lane-change decisions of the controlled tracked vehicles (+1 left, −1 right, 0
         none), as TraCI requests under :data:`LANE_CHANGE_MODE_LEARNED`: SUMO executes one within
         :data:`LANE_CHANGE_HOLD` s where it causes no immediate collision (the gaps it needs are
-        judged before, by :func:`~driverstyle.sim.mobil.safe_lane_requests`)."""
+        judged before, by :func:`~driverstyle.lane_safety.safe_lane_requests`)."""
         import libsumo
 
         if not self._controlled:
