@@ -24,7 +24,7 @@ lane changes the head's: per style the executed changes per km (``run.json``'s
 
     python benchmarks/lane_changes.py [--drivers-per-style 4] [--episodes 4] [--duration 60]
                                       [--seed 0] [--style-file F.toml] [--table OUT.parquet]
-                                      [--rollouts 10] [--demos IN.parquet] [--prior none|idm]
+                                      [--rollouts 10] [--rollout-seed N] [--demos IN.parquet] [--prior none|idm]
                                       [--simulate-vehicles 300] [--simulate-duration 240]
 """
 
@@ -52,6 +52,8 @@ def main() -> int:
     ap.add_argument("--table", default=None, help="also write the demonstrations here")
     ap.add_argument("--json", action="store_true", help="print the figures as JSON")
     ap.add_argument("--rollouts", type=int, default=10, help="rollouts per driver of the learned clones (0: none)")
+    ap.add_argument("--rollout-seed", type=int, default=None,
+                    help="seed of the first rollout (default --seed + 1000); another value (e.g. 500) gives validation rollouts to choose settings on")
     ap.add_argument("--demos", default=None, help="read the demonstrations from this table instead of recording them")
     ap.add_argument("--prior", choices=("none", "idm"), default=None, help="the learned policies' prior (default: train's for the table)")
     ap.add_argument("--simulate-vehicles", type=int, default=300, help="cars on simulate's mixed-style highway (0: skip it)")
@@ -108,7 +110,7 @@ def _learned(table, experts: dict, args, figures: dict) -> list[str]:
         trained = time.perf_counter() - start
         # Other seeds than the demonstrations' (generate's episode seeds come from --seed).
         result = drive(model, all_drivers=True, scenario="lane_changing", episodes=args.rollouts, duration=args.duration,
-                       seed=args.seed + 1000, progress=False)
+                       seed=args.seed + 1000 if args.rollout_seed is None else args.rollout_seed, progress=False)
         rows = lane_change_stats(result.table, by="style")
         figures[algo] = rows
         if not args.json:

@@ -41,6 +41,10 @@ class PolicyController:
         self.model = model
         self.lane_rng = lane_rng if getattr(model, "has_lane_head", False) else None
         self._features: np.ndarray | None = None  # the last observation, which lane_changes shares
+        # Each vehicle's lane at the last lane_changes call and the time of its last change
+        # (−inf: none seen), for the head's rest after a change (TrainConfig.lane_rest).
+        self._lane_seen: np.ndarray | None = None
+        self._changed_at: np.ndarray | None = None
         self.driver_index = np.asarray(driver_index, dtype=np.int64)
         self.sample = sample
         self.rng = rng
@@ -78,8 +82,15 @@ class PolicyController:
         if self.lane_rng is None or state.neighbours is None or self._features is None:
             return None
         lanes = lane_features_from_arrays(np.column_stack([state.neighbours[c] for c in LANE_INPUT_COLUMNS]))
+        lane = np.asarray(state.lane)
+        if self._lane_seen is None or len(lane) != len(self._lane_seen):
+            self._changed_at = np.full(len(lane), -np.inf)
+        else:
+            self._changed_at[lane != self._lane_seen] = state.t
+        self._lane_seen = lane.copy()
         with one_thread():
-            decisions = self.model.decide_lane_changes(self._features, lanes, self.driver_index if self.model.uses_styles else None, rng=self.lane_rng)
+            decisions = self.model.decide_lane_changes(self._features, lanes, self.driver_index if self.model.uses_styles else None, rng=self.lane_rng,
+                                                       since_change=state.t - self._changed_at)
         return safe_lane_requests(decisions, state.neighbours, state.speed)  # the experts' safety criterion
 
 

@@ -333,7 +333,8 @@ def learned_lane_changes(model, sim, tracked, state, rows: np.ndarray, features:
     flags = {lane_exists_column(side) for side in LANE_SIDES}
     lanes = lane_features_from_arrays(np.column_stack([columns[c] if c in flags else columns[c] * k for c in LANE_INPUT_COLUMNS]))
     with one_thread():
-        decisions = model.decide_lane_changes(features, lanes, tracked.driver[rows] if model.uses_styles else None, rng=rng)
+        decisions = model.decide_lane_changes(features, lanes, tracked.driver[rows] if model.uses_styles else None, rng=rng,
+                                              since_change=sim.time - tracked.changed_at[rows])
     # Safety in real units (the unscaled gaps and speeds): a decision the experts' criterion refuses is not asked for.
     decisions = safe_lane_requests(decisions, columns, state.speed[rows])
     sim.request_lane_changes(ids, decisions)
@@ -350,9 +351,10 @@ class _LaneLog:
         self.requests = np.zeros(drivers + 1, dtype=np.int64)
         self.metres = np.zeros(drivers + 1)
 
-    def moved(self, tracked, state, rows: np.ndarray, dt: float) -> None:
+    def moved(self, tracked, state, rows: np.ndarray, dt: float, t: float) -> None:
         lane, edge = state.lane[rows], state.edge[rows]
         changed = (edge == tracked.last_edge[rows]) & (lane != tracked.last_lane[rows]) & (edge >= 0)
+        tracked.changed_at[rows[changed]] = t
         slot = self._slots(tracked.driver[rows])
         # bincount rather than np.add.at: this runs every step for every learned vehicle.
         self.changes += np.bincount(slot, weights=changed, minlength=len(self.changes)).astype(np.int64)
@@ -486,6 +488,7 @@ class _Tracked:
         self.vclass = np.zeros(0, dtype=object)  # SUMO vClass (the lanes a vehicle may change to)
         self.last_lane = np.zeros(0, dtype=np.int64)  # lane index and edge at the last control step (−1: none)
         self.last_edge = np.zeros(0, dtype=np.int64)
+        self.changed_at = np.zeros(0)  # s, simulation time of the last lane change seen (−inf: none)
         self.has_prev = np.zeros(0, dtype=bool)
         self.segment = np.zeros(0, dtype=np.int64)
 
@@ -510,13 +513,14 @@ class _Tracked:
         self.prev_lane = grow(self.prev_lane, 0)
         self.last_lane = grow(self.last_lane, -1)
         self.last_edge = grow(self.last_edge, -1)
+        self.changed_at = grow(self.changed_at, -np.inf)
         self.hist = {k: grow(v, 0.0) for k, v in self.hist.items()}
         self.prev = {k: grow(v, np.nan) for k, v in self.prev.items()}
 
     def keep(self, mask: np.ndarray) -> None:
         self.ids = list(compress(self.ids, mask))
         for name in ("learned", "driver", "min_gap", "speed_factor", "decel", "accel", "last_speed", "record", "fresh", "commanded", "key",
-                     "has_prev", "segment", "prev_lane", "vclass", "last_lane", "last_edge"):
+                     "has_prev", "segment", "prev_lane", "vclass", "last_lane", "last_edge", "changed_at"):
             setattr(self, name, getattr(self, name)[mask])
         self.hist = {k: v[mask] for k, v in self.hist.items()}
         self.prev = {k: v[mask] for k, v in self.prev.items()}
@@ -729,7 +733,7 @@ def _loop(config, model, work, assignment, resolved, *, tracked, stream, record,
                     sim.command(controlled_ids, target)
                     spent["apply"] += time.perf_counter() - clock
                     tracked.commanded[rows] = target
-                    lane_log.moved(tracked, state, rows, dt)
+                    lane_log.moved(tracked, state, rows, dt, t)
                     if lane_rng is not None:
                         asked = learned_lane_changes(model, sim, tracked, state, rows, feats, k, lane_rng)
                         lane_log.asked(tracked.driver[rows], asked)

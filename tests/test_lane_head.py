@@ -101,6 +101,42 @@ def test_the_head_offers_only_changes_the_safety_rule_passes(recording, stylebc)
     assert labels_under_rule(labels, rule).tolist() == [1, 0, 0, 0] and labels_under_rule(labels, None) is labels
 
 
+def test_the_head_rests_after_a_lane_change(recording, stylebc):
+    """TrainConfig.lane_rest: after a change a driver starts no other for lane_rest s. The time
+    since the last change is read from the table in training (its shortest interval is the
+    default) and counted per vehicle by the controllers; within it the head offers no change."""
+    from dataclasses import replace
+
+    from driverstyle.drive import drive
+    from driverstyle.learn.observation import DEFAULT_LANE_REST, shortest_lane_change_interval, since_lane_change
+
+    hand = pd.DataFrame({"driver_id": "d", "episode_id": ["a"] * 6 + ["b"] * 3, "t": [0, 1, 2, 3, 4, 5, 0, 1, 2],
+                         "lane_change": [0, 1, 0, 0, -1, 0, 0, 1, 0]})
+    since = since_lane_change(hand)
+    assert since[:6].tolist() == [np.inf, np.inf, 1, 2, 3, 1] and since[6:].tolist() == [np.inf, np.inf, 1]
+    assert shortest_lane_change_interval(hand) == 3 and shortest_lane_change_interval(hand.iloc[6:]) is None
+    expected = shortest_lane_change_interval(recording)
+    assert stylebc.config.lane_rest == (DEFAULT_LANE_REST if expected is None else expected)
+
+    features, lanes = _inputs(recording)
+    index = stylebc.lookup(recording["driver_id"])
+    free = stylebc.lane_change_probs(features, lanes, index)
+    np.testing.assert_array_equal(stylebc.lane_change_probs(features, lanes, index, since_change=np.full(len(lanes), np.inf)), free)
+    resting = stylebc.lane_change_probs(features, lanes, index, since_change=np.full(len(lanes), 0.5 * stylebc.config.lane_rest))
+    assert (free[:, 1:] > 0).any() and (resting[:, 1:] == 0).all() and np.allclose(resting[:, 0], 1.0)
+
+    # In closed loop: drive counts each vehicle's time since its last change (the same seeds: the same draws).
+    aggressive = next(d for d in stylebc.driver_ids if d.startswith("aggressive"))
+    intervals = {}
+    for rest in (0.0, 5.0):
+        model = replace(stylebc, config=replace(stylebc.config, lane_rest=rest))
+        table = drive(model, driver=aggressive, scenario="lane_changing", episodes=3, duration=40.0, seed=1000, progress=False).table
+        gaps = since_lane_change(table)[table["lane_change"].fillna(0).to_numpy() != 0]
+        intervals[rest] = gaps[np.isfinite(gaps)]
+    assert (intervals[0.0] < 5.0).any(), "without a rest the driver must change twice within 5 s for this test to mean anything"
+    assert not (intervals[5.0] < 5.0).any()
+
+
 def test_decisions_are_seeded_draws_of_the_probabilities(recording, stylebc):
     features, lanes = _inputs(recording)
     index = stylebc.lookup(recording["driver_id"])
@@ -257,3 +293,9 @@ def test_simulate_applies_the_heads_lane_changes_with_no_collision(stylebc, tmp_
     assert sum(r["requests"] for r in off["lane_changes_by_style"].values()) == 0
     assert set(on["lane_changes_by_style"]) == {"aggressive", "keep_speed"}
     assert on["collisions"] == 0 and on["teleports"] == 0
+
+
+@pytest.mark.parametrize("field, value", [("lane_rest", -1.0), ("lane_rest", True), ("lane_rest", 61.0), ("lane_safety", "yes"), ("lane_class_power", 3.0)])
+def test_bad_lane_head_settings_are_refused_by_name(field, value):
+    with pytest.raises(DriverstyleError, match=f"{field}={value!r}"):
+        TrainConfig(**{field: value})

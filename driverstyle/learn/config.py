@@ -79,12 +79,23 @@ class TrainConfig:
     # Unweighted, the rare conservative changes are learned too rarely (−64 %, −42 %); balanced
     # weights reproduce both styles' rates best with either prior, at a slightly worse NLL
     # (which the few validation changes, ~10, make noisy). The rate is what a driver must keep.
+    # With lane_safety (below) the same validation, as the rate left after the safety rule:
+    # power 1 1.83 / 0.24 (seed 1: 1.60 / 0.20), 0.75 1.97 / 0.12, 0.5 2.21 / 0.08, 0 1.99 / 0.17.
     lane_class_power: float = 1.0
     # The head's left/right classes closed where MOBIL's safety criterion refuses the change (the
     # rule every adapter applies to a learned decision, lane_safety.safe_sides), in training and at
-    # inference; the recorded class stays open. Without it the head spreads probability over
-    # unsafe moments it cannot tell from safe ones, which the rule then drops in closed loop.
+    # inference; a recorded change the rule refuses reads as keep. Without it the head spreads probability over
+    # unsafe moments it cannot tell from safe ones, which the rule then drops in closed loop
+    # (the validation above, after the rule: off 0.67 / 0.07 per km, on 1.83 / 0.24; closed loop on
+    # rollout seeds 500+, experts there 1.16 / 0.50: off 0.62 / 0.33, on with lane_rest 1.21 / 0.30).
     lane_safety: bool = True
+    # s: after a lane change a driver starts no other for this long (its left/right classes are
+    # closed, in training and at inference; the controllers count the time per vehicle). None:
+    # the shortest interval between two changes of one episode in the training table (MOBIL
+    # experts: 2 s), or DEFAULT_LANE_REST (1 s) where none has two; train stores the value used.
+    # Without it the head, which sees no lane-change history, turns straight back (measured:
+    # a quarter of its changes within 0.2 s of the one before; the experts' shortest 2 s).
+    lane_rest: float | None = None
     log_std_min: float = -5.0  # clamp of the policy's log standard deviation, normalised accel units
     log_std_max: float = 2.0
     seed: int = 0  # seeds initialisation, shuffling and the warm-up's probes
@@ -112,6 +123,9 @@ class TrainConfig:
             bad.append(f"lane_changes={self.lane_changes!r} (choose None, True or False)")
         if isinstance(self.lane_class_power, bool) or not isinstance(self.lane_class_power, (int, float)) or not 0.0 <= self.lane_class_power <= 2.0:
             bad.append(f"lane_class_power={self.lane_class_power!r} (must be in [0, 2])")
+        if self.lane_rest is not None and (isinstance(self.lane_rest, bool) or not isinstance(self.lane_rest, (int, float))
+                                           or not 0.0 <= self.lane_rest <= 60.0):
+            bad.append(f"lane_rest={self.lane_rest!r} (None, or seconds in [0, 60])")
         if not isinstance(self.lane_safety, bool):
             bad.append(f"lane_safety={self.lane_safety!r} (choose True or False)")
         if not self.log_std_min < self.log_std_max:

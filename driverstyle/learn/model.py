@@ -25,7 +25,7 @@ from driverstyle.learn.networks import (  # noqa: F401 - re-exported
 )
 from driverstyle.learn.observation import (
     FEATURE_NAMES, LANE_CLASSES, LANE_INPUT_COLUMNS, episode_codes, features_from_table, lane_features_from_table, lane_labels_from_table,
-    safe_lane_sides,
+    open_lane_sides, since_lane_change,
 )
 from driverstyle.types import DriverstyleError, UnknownDriverError
 
@@ -163,14 +163,18 @@ class StyleBCModel:
         """Whether the model decides lane changes too (trained on a table with lane changes)."""
         return self.net.has_lane_head
 
-    def lane_change_probs(self, features: np.ndarray, lane_features: np.ndarray, driver_index: np.ndarray | int | None = None) -> np.ndarray:
+    def lane_change_probs(self, features: np.ndarray, lane_features: np.ndarray, driver_index: np.ndarray | int | None = None, *,
+                          since_change: np.ndarray | None = None) -> np.ndarray:
         """Probabilities (float64, (n, 3)) of keep / left / right (:data:`LANE_CLASSES`) at this
         step, one row per vehicle: ``features`` as for :meth:`act`, ``lane_features`` the
         :func:`~driverstyle.learn.observation.lane_features_from_arrays` of the same vehicles.
         Calibrated: the training's class weights are divided out, so they are per-step
         probabilities at the table's time step :attr:`dt`. A side whose lane does not exist has
-        probability 0. ``driver_index`` as for :meth:`act`; a driver with a blend weight below
-        1 mixes its probabilities with the population's by that weight."""
+        probability 0, and so has one the config's rules close: MOBIL's safety criterion
+        (``lane_safety``) and, given ``since_change`` (s since each vehicle's last lane change;
+        inf: none), the rest after a change (``lane_rest``). ``driver_index`` as for
+        :meth:`act`; a driver with a blend weight below 1 mixes its probabilities with the
+        population's by that weight."""
         if not self.has_lane_head:
             raise DriverstyleError(f"this {self.algo} model has no lane-change head: train it on a table with lane changes "
                                    "(generate --scenario lane_changing, or an import with the lane-change columns)")
@@ -184,7 +188,7 @@ class StyleBCModel:
         with torch.no_grad():
             x = net.normalise_obs(torch.from_numpy(obs))
             lane_raw = torch.from_numpy(raw)
-            lane_x, mask = net.normalise_lane(lane_raw), lane_mask(lane_raw, safe=self._safe_sides(raw, obs))
+            lane_x, mask = net.normalise_lane(lane_raw), lane_mask(lane_raw, sides=self._open_sides(raw, obs, since_change))
             probs = lane_log_probs(net.target.lane_logits(net.target.shared(x), lane_x), mask, net.lane_log_weights).exp()
             if rows is not None and net.style is not None and (weights > 0).any():
                 c = net.style_table(rows)
@@ -193,20 +197,22 @@ class StyleBCModel:
         return probs.numpy().astype(np.float64)
 
     def decide_lane_changes(self, features: np.ndarray, lane_features: np.ndarray, driver_index: np.ndarray | int | None = None, *,
-                            rng: np.random.Generator) -> np.ndarray:
+                            rng: np.random.Generator, since_change: np.ndarray | None = None) -> np.ndarray:
         """One lane-change decision per vehicle for this step: −1 right, 0 keep, +1 left (int64),
         drawn from :meth:`lane_change_probs` with ``rng`` (seeded by the caller). A draw, not the
         argmax: a lane change is a rare event of a few per cent per step at most, so the argmax
         would nearly always keep the lane, while the draw reproduces the learned rate per step
-        (call it once per :attr:`dt` of simulated time)."""
-        probs = self.lane_change_probs(features, lane_features, driver_index)
+        (call it once per :attr:`dt` of simulated time); ``since_change`` as there."""
+        probs = self.lane_change_probs(features, lane_features, driver_index, since_change=since_change)
         u = rng.random(len(probs))
         choice = (u[:, None] >= np.cumsum(probs, axis=1)).sum(axis=1).clip(max=len(LANE_CLASSES) - 1)
         return np.asarray(LANE_CLASSES, dtype=np.int64)[choice]
 
-    def _safe_sides(self, lane_raw: np.ndarray, obs: np.ndarray) -> torch.Tensor | None:
-        """The sides the head may choose by :attr:`TrainConfig.lane_safety` (None: every side whose lane exists)."""
-        return torch.from_numpy(safe_lane_sides(lane_raw, obs[:, 0])) if self.config.lane_safety else None
+    def _open_sides(self, lane_raw: np.ndarray, obs: np.ndarray, since_change: np.ndarray | None) -> torch.Tensor | None:
+        """The sides the head may choose by its config's rules (``lane_safety``, ``lane_rest``;
+        :func:`open_lane_sides`); None: every side whose lane exists."""
+        sides = open_lane_sides(lane_raw, obs[:, 0], since_change, safety=self.config.lane_safety, rest=self.config.lane_rest)
+        return None if sides is None else torch.from_numpy(sides)
 
     def observations(self, features) -> np.ndarray:
         """``features`` as the float32 (n, n_features) array the policy takes (one row: one vehicle)."""
@@ -248,7 +254,7 @@ class StyleBCModel:
         if self.has_lane_head:  # the joint likelihood, as in training (the table must carry the lane-change columns)
             raw = torch.as_tensor(lane_features_from_table(table)[known])
             labels = torch.as_tensor(lane_labels_from_table(table)[known])
-            lane = LaneRows(x=self.net.normalise_lane(raw), labels=labels, mask=lane_mask(raw, labels, self._safe_sides(raw.numpy(), obs_raw)),
+            lane = LaneRows(x=self.net.normalise_lane(raw), labels=labels, mask=lane_mask(raw, labels, self._open_sides(raw.numpy(), obs_raw, since_lane_change(table)[known])),
                             log_weights=self.net.lane_log_weights)
         errors = style_errors(self.net.style, self.net.style_table.weight, obs, act, torch.as_tensor(codes[known]), len(keys), metric=metric, lane=lane)
         # Back to physical units: log-density gains log(act_std), squared error scales by act_std².

@@ -302,26 +302,26 @@ class StyleBCNet(nn.Module):
         return self.style(x, self.style_table(rows))
 
 
-def lane_mask(lane_raw: torch.Tensor, labels: torch.Tensor | None = None, safe: torch.Tensor | None = None) -> torch.Tensor:
+def lane_mask(lane_raw: torch.Tensor, labels: torch.Tensor | None = None, sides: torch.Tensor | None = None) -> torch.Tensor:
     """The classes open to each row, bool (n, 3): keep always, left/right where that lane exists
-    (raw lane features, LANE_INPUT_COLUMNS' last two) and, with ``safe`` (bool (n, 2), left then
-    right: :func:`~driverstyle.learn.observation.safe_lane_sides`), where a change there is safe;
-    the recorded class in any case."""
+    (raw lane features, LANE_INPUT_COLUMNS' last two) and, with ``sides`` (bool (n, 2), left then
+    right: :func:`~driverstyle.learn.observation.open_lane_sides`), where the head's rules leave
+    that side open; the recorded class in any case."""
     open_ = torch.stack([torch.ones_like(lane_raw[:, -2], dtype=torch.bool), lane_raw[:, -2] > 0.5, lane_raw[:, -1] > 0.5], dim=-1)
-    if safe is not None:
-        open_[:, 1:] &= safe.to(torch.bool)
+    if sides is not None:
+        open_[:, 1:] &= sides.to(torch.bool)
     if labels is not None:
         open_ = open_ | nn.functional.one_hot(labels, len(LANE_CLASSES)).bool()
     return open_
 
 
-def labels_under_rule(labels: np.ndarray, safe: np.ndarray | None) -> np.ndarray:
-    """``labels`` (indices into LANE_CLASSES) with every recorded change that ``safe`` (bool
-    (n, 2), left then right) refuses read as keep: no controller under the rule can make it, and
-    a head that learned it would offer changes near it that the rule then drops."""
-    if safe is None:
+def labels_under_rule(labels: np.ndarray, sides: np.ndarray | None) -> np.ndarray:
+    """``labels`` (indices into LANE_CLASSES) with every recorded change to a side that ``sides``
+    (bool (n, 2), left then right: the head's rules) closes read as keep: no controller under the
+    rules can make it, and a head that learned it would offer changes near it that they then drop."""
+    if sides is None:
         return labels
-    refused = ((labels == 1) & ~safe[:, 0]) | ((labels == 2) & ~safe[:, 1])
+    refused = ((labels == 1) & ~sides[:, 0]) | ((labels == 2) & ~sides[:, 1])
     return np.where(refused, 0, labels)
 
 

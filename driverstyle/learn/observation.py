@@ -123,6 +123,57 @@ def lane_features_from_table(table: pd.DataFrame) -> np.ndarray:
     return lane_features_from_arrays(np.column_stack([table[c].to_numpy(dtype=np.float64) for c in LANE_INPUT_COLUMNS]))
 
 
+def open_lane_sides(lane_raw: np.ndarray, speed: np.ndarray, since_change: np.ndarray | None, *, safety: bool,
+                    rest: float | None) -> np.ndarray | None:
+    """bool ``(n, 2)``, left then right: the sides on which the lane-change head may start a
+    change, by the rules of its TrainConfig: with ``safety`` where :func:`safe_lane_sides` passes
+    it, and not within ``rest`` s of the vehicle's last change (``since_change``, s; None or inf:
+    none known). None: no rule closes a side (the lane-exists flags still do)."""
+    rested = None
+    if rest and since_change is not None:
+        rested = ~(np.asarray(since_change, dtype=np.float64) < rest)
+    if not safety:
+        return None if rested is None else np.repeat(rested[:, None], 2, axis=1)
+    safe = safe_lane_sides(lane_raw, speed)
+    return safe if rested is None else safe & rested[:, None]
+
+
+#: s: a driver's rest after a lane change where the training table shows none with two
+#: (TrainConfig.lane_rest): SUMO's hold of a requested change (sim.base.LANE_CHANGE_HOLD).
+DEFAULT_LANE_REST = 1.0
+
+
+def since_lane_change(table: pd.DataFrame) -> np.ndarray:
+    """Seconds from each row back to the last lane change its episode started before it (the
+    row's own change not counted; inf where the episode started none before), float64."""
+    codes, _ = episode_codes(table)
+    t = table["t"].to_numpy(dtype=np.float64)
+    changed = np.nan_to_num(table[LANE_CHANGE_COLUMN].to_numpy(dtype=np.float64)) != 0
+    order = np.lexsort((t, codes))
+    c, tt, ch = codes[order], t[order], changed[order]
+    # The time of the last change at or before each row (ffill within the episode), then taken
+    # from the row before, so that a row's own change does not count.
+    stamp = np.where(ch, tt, np.nan)
+    last = pd.Series(stamp).groupby(c).ffill().to_numpy()
+    before = np.full(len(tt), np.nan)
+    same = np.r_[False, c[1:] == c[:-1]]
+    before[1:] = np.where(same[1:], last[:-1], np.nan)
+    out = np.empty(len(tt))
+    out[order] = np.where(np.isnan(before), np.inf, tt - before)
+    return out
+
+
+def shortest_lane_change_interval(table: pd.DataFrame) -> float | None:
+    """The shortest time (s) between two lane changes one episode of ``table`` started; None
+    where no episode started two."""
+    changed = np.nan_to_num(table[LANE_CHANGE_COLUMN].to_numpy(dtype=np.float64)) != 0
+    if not changed.any():
+        return None
+    since = since_lane_change(table)[changed]
+    since = since[np.isfinite(since)]
+    return float(since.min()) if len(since) else None
+
+
 def lane_labels_from_table(table: pd.DataFrame) -> np.ndarray:
     """Class of each row for the lane-change head (index into :data:`LANE_CLASSES`), int64."""
     if LANE_CHANGE_COLUMN not in table.columns:

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import math
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pandas as pd
@@ -34,7 +34,8 @@ from driverstyle.desired_speed import table_reference_speed
 from driverstyle.learn.model import ALGOS, TABLE_ALGOS, StyleBCModel, StyleBCNet, TrainConfig, beta_nll, style_errors
 from driverstyle.learn.networks import LaneRows, labels_under_rule, lane_loss, lane_mask
 from driverstyle.learn.observation import (
-    episode_codes, features_from_table, has_lane_changes, lane_features_from_table, lane_labels_from_table, safe_lane_sides,
+    episode_codes, features_from_table, has_lane_changes, lane_features_from_table, lane_labels_from_table,
+    DEFAULT_LANE_REST, open_lane_sides, shortest_lane_change_interval, since_lane_change,
 )
 from driverstyle.table import table_sha256
 from driverstyle.types import IDM_COLUMNS, DriverstyleError
@@ -56,6 +57,7 @@ class TrainingData:
     episode_driver: np.ndarray  # int64 (E,), driver code of each episode
     lane_obs: np.ndarray | None = None  # float32 (n, 10), the lane-change head's raw inputs; None: no head
     lane_labels: np.ndarray | None = None  # int64 (n,), class per row (index into LANE_CLASSES)
+    lane_since: np.ndarray | None = None  # float64 (n,), s since the episode's last lane change (inf: none)
 
     @classmethod
     def from_table(cls, table: pd.DataFrame, *, history: int, lane_head: bool = False) -> "TrainingData":
@@ -63,6 +65,7 @@ class TrainingData:
         # Read before anything else, so that a table without the neighbour columns fails first.
         lane_obs = lane_features_from_table(table) if lane_head else None
         lane_labels = lane_labels_from_table(table) if lane_head else None
+        lane_since = since_lane_change(table) if lane_head else None
         act = table["accel"].to_numpy(dtype=np.float64)
         keep = np.isfinite(act)
         if not keep.any():
@@ -80,6 +83,7 @@ class TrainingData:
             episode_driver=np.searchsorted(np.asarray(driver_ids, dtype=object), keys["driver_id"].to_numpy(dtype=object)).astype(np.int64),
             lane_obs=None if lane_obs is None else lane_obs[keep],
             lane_labels=None if lane_labels is None else lane_labels[keep],
+            lane_since=None if lane_since is None else lane_since[keep],
         )
 
 
@@ -113,14 +117,14 @@ class StyleBCTrainer:
         net.set_normalisation(data.obs, data.act)
         lane = None
         if data.lane_obs is not None:
-            safe = safe_lane_sides(data.lane_obs, data.obs[:, 0]) if config.lane_safety else None
-            lane_labels = labels_under_rule(data.lane_labels, safe)
+            sides = open_lane_sides(data.lane_obs, data.obs[:, 0], data.lane_since, safety=config.lane_safety, rest=config.lane_rest)
+            lane_labels = labels_under_rule(data.lane_labels, sides)
             net.set_lane_normalisation(data.lane_obs, lane_labels, config.lane_class_power)
         net.to(device)
         if data.lane_obs is not None:
             raw = torch.as_tensor(data.lane_obs, device=device)
             labels = torch.as_tensor(lane_labels, device=device)
-            mask = lane_mask(raw, labels, None if safe is None else torch.as_tensor(safe, device=device))
+            mask = lane_mask(raw, labels, None if sides is None else torch.as_tensor(sides, device=device))
             lane = LaneRows(x=net.normalise_lane(raw), labels=labels, mask=mask, log_weights=net.lane_log_weights)
         codes = torch.as_tensor(data.episode_codes, device=device)
         return cls(
@@ -316,6 +320,9 @@ def train(table: pd.DataFrame, *, algo: str = "stylebc", n_styles: int | None = 
     # The lane-change head: on for a table with lane changes unless config says otherwise.
     lane_head = has_lane_changes(table) if config.lane_changes is None else config.lane_changes
     data = TrainingData.from_table(table, history=config.history, lane_head=lane_head)
+    if lane_head and config.lane_rest is None:  # the rest the demonstrations show, stored with the model
+        shortest = shortest_lane_change_interval(table)
+        config = replace(config, lane_rest=DEFAULT_LANE_REST if shortest is None else shortest)
     if n_styles is not None and n_styles > len(data.episode_keys):
         # Each style vector is chosen by at least one episode; more vectors than episodes stay untrained.
         raise DriverstyleError(f"n_styles={n_styles} is more than the table's {len(data.episode_keys)} episodes: give at most {len(data.episode_keys)}")
