@@ -252,10 +252,9 @@ class StyleBCModel:
         act = (torch.as_tensor(accel[known]) - self.net.act_mean) / self.net.act_std
         lane = None
         if self.has_lane_head:  # the joint likelihood, as in training (the table must carry the lane-change columns)
-            raw = torch.as_tensor(lane_features_from_table(table)[known])
-            labels = torch.as_tensor(lane_labels_from_table(table)[known])
-            lane = LaneRows(x=self.net.normalise_lane(raw), labels=labels, mask=lane_mask(raw, labels, self._open_sides(raw.numpy(), obs_raw, since_lane_change(table)[known])),
-                            log_weights=self.net.lane_log_weights)
+            raw = lane_features_from_table(table)[known]
+            sides = open_lane_sides(raw, obs_raw[:, 0], since_lane_change(table)[known], safety=self.config.lane_safety, rest=self.config.lane_rest)
+            lane = LaneRows.of(self.net, raw, lane_labels_from_table(table)[known], sides)
         errors = style_errors(self.net.style, self.net.style_table.weight, obs, act, torch.as_tensor(codes[known]), len(keys), metric=metric, lane=lane)
         # Back to physical units: log-density gains log(act_std), squared error scales by act_std².
         errors = errors + torch.log(self.net.act_std) if metric == "nll" else errors * self.net.act_std**2

@@ -352,6 +352,16 @@ class LaneRows:
     def take(self, idx: torch.Tensor) -> "LaneRows":
         return LaneRows(x=self.x[idx], labels=self.labels[idx], mask=self.mask[idx], log_weights=self.log_weights)
 
+    @classmethod
+    def of(cls, net: "StyleBCNet", lane_raw: np.ndarray, labels: np.ndarray, sides: np.ndarray | None, device=None) -> "LaneRows":
+        """The rows of raw head inputs ``lane_raw`` and recorded ``labels`` under the head's rules
+        ``sides`` (:func:`~driverstyle.learn.observation.open_lane_sides`): a recorded change they
+        close reads as keep (:func:`labels_under_rule`), and the closed sides are masked."""
+        raw = torch.as_tensor(lane_raw, device=device)
+        labels = torch.as_tensor(labels_under_rule(labels, sides), device=device)
+        mask = lane_mask(raw, labels, None if sides is None else torch.as_tensor(sides, device=device))
+        return cls(x=net.normalise_lane(raw), labels=labels, mask=mask, log_weights=net.lane_log_weights)
+
 
 def style_errors(style: StylePolicy, vectors: torch.Tensor, obs: torch.Tensor, act: torch.Tensor, codes: torch.Tensor, n_episodes: int, *, metric: str = "nll",
                  lane: LaneRows | None = None) -> torch.Tensor:

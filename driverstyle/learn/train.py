@@ -32,7 +32,7 @@ from tqdm.auto import tqdm
 
 from driverstyle.desired_speed import table_reference_speed
 from driverstyle.learn.model import ALGOS, TABLE_ALGOS, StyleBCModel, StyleBCNet, TrainConfig, beta_nll, style_errors
-from driverstyle.learn.networks import LaneRows, labels_under_rule, lane_loss, lane_mask
+from driverstyle.learn.networks import LaneRows, labels_under_rule, lane_loss
 from driverstyle.learn.observation import (
     episode_codes, features_from_table, has_lane_changes, lane_features_from_table, lane_labels_from_table,
     DEFAULT_LANE_REST, open_lane_sides, shortest_lane_change_interval, since_lane_change,
@@ -122,10 +122,7 @@ class StyleBCTrainer:
             net.set_lane_normalisation(data.lane_obs, lane_labels, config.lane_class_power)
         net.to(device)
         if data.lane_obs is not None:
-            raw = torch.as_tensor(data.lane_obs, device=device)
-            labels = torch.as_tensor(lane_labels, device=device)
-            mask = lane_mask(raw, labels, None if sides is None else torch.as_tensor(sides, device=device))
-            lane = LaneRows(x=net.normalise_lane(raw), labels=labels, mask=mask, log_weights=net.lane_log_weights)
+            lane = LaneRows.of(net, data.lane_obs, data.lane_labels, sides, device)
         codes = torch.as_tensor(data.episode_codes, device=device)
         return cls(
             net=net,
