@@ -8,9 +8,10 @@ controller :func:`~driverstyle.drive.episode_controller` (drive's, the same draw
 
 Learned lane changes: in a scenario whose ego changes lanes (``lane_changing``), a model with
 the lane-change head changes lanes in every simulator: in SUMO through ``changeLaneRelative``
-under LC2013's safe-gap check, in highway-env through its LANE_LEFT / LANE_RIGHT meta-actions
-(the target lane its steering controller follows) under the same safe-gap rule,
-:func:`~driverstyle.sim.highway.lane_change_is_safe`. The free episodes' lane-change rates are
+(SUMO's learned lane-change mode: no immediate collision), in highway-env through its LANE_LEFT /
+LANE_RIGHT meta-actions (the target lane its steering controller follows) under the same check,
+:func:`~driverstyle.sim.highway.lane_change_is_safe`; in both, only decisions that MOBIL's safety
+criterion passes (:mod:`driverstyle.lane_safety`, in the controller). The free episodes' lane-change rates are
 compared per driver (``lane_changes`` in crosscheck.json).
 
 highway-env runs in two modes (``driverstyle/sim/highway.py``):
@@ -210,9 +211,9 @@ def _format_lane_changes(results: list[dict]) -> list[str]:
     def rate(f):
         return "—" if f["per_km"] is None else f"{f['per_km']:.2f} ({f['lane_changes']})"
 
-    lines = ["lane changes per km (count) in the free episodes, the learned decisions applied: SUMO under LC2013's "
-             "safe-gap check, highway-env by its LANE_LEFT/LANE_RIGHT meta-actions under the same rule "
-             "(driverstyle.sim.highway.lane_change_is_safe)",
+    lines = ["lane changes per km (count) in the free episodes, the learned decisions applied (those MOBIL's safety criterion "
+             "passes): SUMO by changeLaneRelative under its learned lane-change mode, highway-env by its LANE_LEFT/LANE_RIGHT "
+             "meta-actions under the same check (driverstyle.sim.highway.lane_change_is_safe)",
              f"{'driver':<18} {'SUMO':>12} {'native':>12} {'Δ':>6} {'matched':>12} {'Δ':>6} {'refused native/matched':>23}"]
     for r in results:
         lc = r["lane_changes"]
