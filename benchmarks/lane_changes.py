@@ -13,7 +13,8 @@ fresh traffic (``drive --scenario lane_changing``, other seeds than the demonstr
 learned decisions applied through libsumo under SUMO's safety check. Per style it prints the
 same figures and checks Style BC's lane changes per km within ±20 % of the experts', its
 median accepted lead and lag gaps within ±15 %, the order kept and 0 collisions; BC, which has
-no style vector, is shown beside it.
+no style vector, is shown beside it. Each prints too its error in the paper's three
+car-following metrics (avg speed, mean gap, total distance) against the experts per style.
 
 Then (``--simulate-vehicles N``, default 300; 0 skips it) Style BC's drivers of all three styles
 mixed drive ``simulate`` on a 10 km 3-lane highway at the scenario's 30 m/s limit (N cars,
@@ -113,11 +114,16 @@ def _learned(table, experts: dict, args, figures: dict) -> list[str]:
                        seed=args.seed + 1000 if args.rollout_seed is None else args.rollout_seed, progress=False)
         rows = lane_change_stats(result.table, by="style")
         figures[algo] = rows
+        following = _car_following_errors(table, result.table)
+        figures[f"{algo}_car_following"] = following
         if not args.json:
             print(f"\n{algo} ({model.config.prior} prior, lane-change head {'on' if model.has_lane_head else 'off'}; trained in {trained:.0f} s), "
                   f"{args.rollouts} rollouts x {args.duration:g} s per driver on fresh traffic ({time.perf_counter() - start - trained:.0f} s), "
                   f"{result.collisions} collisions:")
             _print_rows(rows)
+            print("  the paper's car-following metrics (Table 2), learned against the experts per style: "
+                  + "; ".join(f"{r['group']} avg speed {r['avg_speed']:+.1%}, mean gap {r['mean_gap']:+.1%}, distance {r['total_distance']:+.1%}"
+                              for r in following))
         if result.collisions:
             failures.append(f"{algo}: {result.collisions} collision(s)")
         if algo != "stylebc":
@@ -143,6 +149,19 @@ def _learned(table, experts: dict, args, figures: dict) -> list[str]:
             if not by[faster]["per_km"] > by[slower]["per_km"]:
                 failures.append(f"stylebc: lane-change rate {faster} {by[faster]['per_km']:.2f}/km is not above {slower} {by[slower]['per_km']:.2f}/km")
     return failures
+
+
+def _car_following_errors(experts, learned) -> list[dict]:
+    """Per style, the learned rollouts' relative error in the paper's three car-following metrics
+    (``stats``' avg_speed, mean_gap, total_distance: means over episodes) against the experts'."""
+    from driverstyle.metrics import group_stats
+
+    mine = {r["group"]: r for r in group_stats(learned, by="style")}
+    out = []
+    for r in group_stats(experts, by="style"):
+        if r["group"] in mine:
+            out.append({"group": r["group"], **{k: mine[r["group"]][k] / r[k] - 1 for k in ("avg_speed", "mean_gap", "total_distance")}})
+    return out
 
 
 def _simulate_mixed(model, args, figures: dict) -> list[str]:
