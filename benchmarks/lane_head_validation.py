@@ -29,8 +29,10 @@ import numpy as np
 import pandas as pd
 
 from driverstyle.lanes import lane_change_stats
+from driverstyle.learn.networks import labels_under_rule
 from driverstyle.learn.observation import (
-    episode_codes, features_from_table, lane_features_from_table, lane_labels_from_table, safe_lane_sides,
+    episode_codes, features_from_table, lane_features_from_table, lane_labels_from_table, open_lane_sides, safe_lane_sides,
+    since_lane_change,
 )
 from driverstyle.learn.recipe import default_config
 from driverstyle.learn.train import train
@@ -49,10 +51,13 @@ def head_figures(model, val: pd.DataFrame) -> dict:
     """Open-loop figures of the head on ``val`` (see the module docstring)."""
     index = model.lookup(val["driver_id"].astype(str)) if model.uses_styles else None
     features, lanes = features_from_table(val, history=model.config.history), lane_features_from_table(val)
-    probs = model.lane_change_probs(features, lanes, index)
+    since = since_lane_change(val)
+    probs = model.lane_change_probs(features, lanes, index, since_change=since)
     safe = safe_lane_sides(lanes, features[:, 0])
     kept = probs[:, 1] * safe[:, 0] + probs[:, 2] * safe[:, 1]  # left, right: what the rule lets through
-    labels = lane_labels_from_table(val)
+    # A recorded change the model's rules refuse scores as keep, as in training (labels_under_rule).
+    sides = open_lane_sides(lanes, features[:, 0], since, safety=model.config.lane_safety, rest=model.config.lane_rest)
+    labels = labels_under_rule(lane_labels_from_table(val), sides)
     nll = float(-np.log(np.maximum(probs[np.arange(len(val)), labels], 1e-12)).mean())
     change = 1.0 - probs[:, 0]
     moved = labels != 0

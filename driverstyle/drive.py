@@ -44,6 +44,7 @@ class PolicyController:
         # Each vehicle's lane at the last lane_changes call and the time of its last change
         # (−inf: none seen), for the head's rest after a change (TrainConfig.lane_rest).
         self._lane_seen: np.ndarray | None = None
+        self._t_seen = -np.inf
         self._changed_at: np.ndarray | None = None
         self.driver_index = np.asarray(driver_index, dtype=np.int64)
         self.sample = sample
@@ -86,8 +87,10 @@ class PolicyController:
         if self._lane_seen is None or len(lane) != len(self._lane_seen):
             self._changed_at = np.full(len(lane), -np.inf)
         else:
-            self._changed_at[lane != self._lane_seen] = state.t
-        self._lane_seen = lane.copy()
+            # The change started at the step before the one that shows the new lane (the table's
+            # lane_change row, from which training counts the rest).
+            self._changed_at[lane != self._lane_seen] = self._t_seen
+        self._lane_seen, self._t_seen = lane.copy(), state.t
         with one_thread():
             decisions = self.model.decide_lane_changes(self._features, lanes, self.driver_index if self.model.uses_styles else None, rng=self.lane_rng,
                                                        since_change=state.t - self._changed_at)

@@ -354,7 +354,7 @@ class _LaneLog:
     def moved(self, tracked, state, rows: np.ndarray, dt: float, t: float) -> None:
         lane, edge = state.lane[rows], state.edge[rows]
         changed = (edge == tracked.last_edge[rows]) & (lane != tracked.last_lane[rows]) & (edge >= 0)
-        tracked.changed_at[rows[changed]] = t
+        tracked.changed_at[rows[changed]] = t - dt  # started at the control step before (the table's lane_change row)
         slot = self._slots(tracked.driver[rows])
         # bincount rather than np.add.at: this runs every step for every learned vehicle.
         self.changes += np.bincount(slot, weights=changed, minlength=len(self.changes)).astype(np.int64)

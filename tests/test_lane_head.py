@@ -161,6 +161,39 @@ def test_the_model_file_keeps_the_head(recording, stylebc, tmp_path):
     np.testing.assert_allclose(again.act(features, index), stylebc.act(features, index), atol=1e-6)
 
 
+def test_heads_written_before_the_safety_rule_load_without_it(recording, stylebc, tmp_path):
+    """A model file whose config has no lane_safety (written before the rule entered training)
+    loads with lane_safety False: its head was trained without the rule. A missing lane_rest
+    reads None: no rest."""
+    import torch
+
+    path = tmp_path / "old.pt"
+    save(stylebc, path)
+    payload = torch.load(path, weights_only=True)
+    del payload["config"]["lane_safety"], payload["config"]["lane_rest"]
+    torch.save(payload, path)
+    old = load(path)
+    assert old.config.lane_safety is False and old.config.lane_rest is None
+    assert load(tmp_path / "old.pt").has_lane_head
+
+
+def test_controllers_count_the_rest_from_the_step_a_change_started(stylebc):
+    """drive's controller stamps a lane change at the step before the one that shows the new lane
+    (the table's lane_change row, from which training counts the rest)."""
+    from driverstyle.drive import PolicyController
+    from driverstyle.sim.base import FollowerState
+
+    controller = PolicyController(stylebc, np.array([0]), lane_rng=np.random.default_rng(0))
+    columns = {c: np.array([np.nan]) for c in LANE_INPUT_COLUMNS}
+    columns["left_lane_exists"] = columns["right_lane_exists"] = np.array([True])
+    for t, lane in ((0.0, 0), (0.1, 0), (0.2, 1), (0.3, 1)):
+        state = FollowerState(t=t, vehicle_ids=("ego",), position=np.array([10.0 * t]), lane=np.array([lane]), speed=np.array([25.0]),
+                              gap=np.array([50.0]), leader_speed=np.array([25.0]), collided=np.array([False]), neighbours=columns)
+        controller(state)
+        controller.lane_changes(state)
+    assert controller._changed_at.tolist() == [0.1]
+
+
 def test_old_model_files_load_without_a_head():
     old = load(DATA / "model_prior_normalisation_copy.pt")
     assert not old.has_lane_head

@@ -91,7 +91,10 @@ def _model_from_payload(payload: dict) -> StyleBCModel:
     algo = _typed(payload, "algo", str)
     if algo not in ALGOS:
         raise _Damaged(f"unknown algo {algo!r}")
-    config_values = _typed(payload, "config", dict)
+    config_values = dict(_typed(payload, "config", dict))
+    # A head written before the safety rule entered training was trained without it: keep it so
+    # (its adapters still drop the refused draws). A missing lane_rest reads None: no rest.
+    config_values.setdefault("lane_safety", False)
     # Hyper-parameters added since the file was written take their defaults; a different
     # architecture shows up below, as weights that do not fit.
     config = TrainConfig.from_dict({f.name: config_values[f.name] for f in fields(TrainConfig) if f.name in config_values})

@@ -123,6 +123,13 @@ def lane_features_from_table(table: pd.DataFrame) -> np.ndarray:
     return lane_features_from_arrays(np.column_stack([table[c].to_numpy(dtype=np.float64) for c in LANE_INPUT_COLUMNS]))
 
 
+#: s: times closer than this to the rest count as at it (float noise of a table's clock).
+REST_TOLERANCE = 1e-6
+#: s: a driver's rest after a lane change where the training table shows none with two
+#: (TrainConfig.lane_rest): SUMO's hold of a requested change (sim.base.LANE_CHANGE_HOLD).
+DEFAULT_LANE_REST = 1.0
+
+
 def open_lane_sides(lane_raw: np.ndarray, speed: np.ndarray, since_change: np.ndarray | None, *, safety: bool,
                     rest: float | None) -> np.ndarray | None:
     """bool ``(n, 2)``, left then right: the sides on which the lane-change head may start a
@@ -131,16 +138,12 @@ def open_lane_sides(lane_raw: np.ndarray, speed: np.ndarray, since_change: np.nd
     none known). None: no rule closes a side (the lane-exists flags still do)."""
     rested = None
     if rest and since_change is not None:
-        rested = ~(np.asarray(since_change, dtype=np.float64) < rest)
+        # Times on a 0.1-s grid differ by float noise: a change exactly ``rest`` after the last is open.
+        rested = ~(np.asarray(since_change, dtype=np.float64) < rest - REST_TOLERANCE)
     if not safety:
         return None if rested is None else np.repeat(rested[:, None], 2, axis=1)
     safe = safe_lane_sides(lane_raw, speed)
     return safe if rested is None else safe & rested[:, None]
-
-
-#: s: a driver's rest after a lane change where the training table shows none with two
-#: (TrainConfig.lane_rest): SUMO's hold of a requested change (sim.base.LANE_CHANGE_HOLD).
-DEFAULT_LANE_REST = 1.0
 
 
 def since_lane_change(table: pd.DataFrame) -> np.ndarray:
@@ -171,7 +174,7 @@ def shortest_lane_change_interval(table: pd.DataFrame) -> float | None:
         return None
     since = since_lane_change(table)[changed]
     since = since[np.isfinite(since)]
-    return float(since.min()) if len(since) else None
+    return round(float(since.min()), 6) if len(since) else None
 
 
 def lane_labels_from_table(table: pd.DataFrame) -> np.ndarray:
