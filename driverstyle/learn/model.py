@@ -188,7 +188,8 @@ class StyleBCModel:
         with torch.no_grad():
             x = net.normalise_obs(torch.from_numpy(obs))
             lane_raw = torch.from_numpy(raw)
-            lane_x, mask = net.normalise_lane(lane_raw), lane_mask(lane_raw, sides=self._open_sides(raw, obs, since_change))
+            sides = self._open_sides(raw, obs, since_change)
+            lane_x, mask = net.normalise_lane(lane_raw), lane_mask(lane_raw, sides=None if sides is None else torch.from_numpy(sides))
             probs = lane_log_probs(net.target.lane_logits(net.target.shared(x), lane_x), mask, net.lane_log_weights).exp()
             if rows is not None and net.style is not None and (weights > 0).any():
                 c = net.style_table(rows)
@@ -208,11 +209,10 @@ class StyleBCModel:
         choice = (u[:, None] >= np.cumsum(probs, axis=1)).sum(axis=1).clip(max=len(LANE_CLASSES) - 1)
         return np.asarray(LANE_CLASSES, dtype=np.int64)[choice]
 
-    def _open_sides(self, lane_raw: np.ndarray, obs: np.ndarray, since_change: np.ndarray | None) -> torch.Tensor | None:
+    def _open_sides(self, lane_raw: np.ndarray, obs: np.ndarray, since_change: np.ndarray | None) -> np.ndarray | None:
         """The sides the head may choose by its config's rules (``lane_safety``, ``lane_rest``;
         :func:`open_lane_sides`); None: every side whose lane exists."""
-        sides = open_lane_sides(lane_raw, obs[:, 0], since_change, safety=self.config.lane_safety, rest=self.config.lane_rest)
-        return None if sides is None else torch.from_numpy(sides)
+        return open_lane_sides(lane_raw, obs[:, 0], since_change, safety=self.config.lane_safety, rest=self.config.lane_rest)
 
     def observations(self, features) -> np.ndarray:
         """``features`` as the float32 (n, n_features) array the policy takes (one row: one vehicle)."""
@@ -253,8 +253,7 @@ class StyleBCModel:
         lane = None
         if self.has_lane_head:  # the joint likelihood, as in training (the table must carry the lane-change columns)
             raw = lane_features_from_table(table)[known]
-            sides = open_lane_sides(raw, obs_raw[:, 0], since_lane_change(table)[known], safety=self.config.lane_safety, rest=self.config.lane_rest)
-            lane = LaneRows.of(self.net, raw, lane_labels_from_table(table)[known], sides)
+            lane = LaneRows.of(self.net, raw, lane_labels_from_table(table)[known], self._open_sides(raw, obs_raw, since_lane_change(table)[known]))
         errors = style_errors(self.net.style, self.net.style_table.weight, obs, act, torch.as_tensor(codes[known]), len(keys), metric=metric, lane=lane)
         # Back to physical units: log-density gains log(act_std), squared error scales by act_std².
         errors = errors + torch.log(self.net.act_std) if metric == "nll" else errors * self.net.act_std**2

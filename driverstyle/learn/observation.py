@@ -170,11 +170,15 @@ def shortest_lane_change_interval(table: pd.DataFrame) -> float | None:
     """The shortest time (s) between two lane changes one episode of ``table`` started; None
     where no episode started two."""
     changed = np.nan_to_num(table[LANE_CHANGE_COLUMN].to_numpy(dtype=np.float64)) != 0
-    if not changed.any():
-        return None
-    since = since_lane_change(table)[changed]
-    since = since[np.isfinite(since)]
-    return round(float(since.min()), 6) if len(since) else None
+    return shortest_interval(since_lane_change(table), changed) if changed.any() else None
+
+
+def shortest_interval(since: np.ndarray, changed: np.ndarray) -> float | None:
+    """:func:`shortest_lane_change_interval` from rows' :func:`since_lane_change` and whether each
+    started a change (any subset of a table's rows that keeps its change rows)."""
+    gaps = since[changed]
+    gaps = gaps[np.isfinite(gaps)]
+    return round(float(gaps.min()), 6) if len(gaps) else None
 
 
 def lane_labels_from_table(table: pd.DataFrame) -> np.ndarray:

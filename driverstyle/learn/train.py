@@ -35,7 +35,7 @@ from driverstyle.learn.model import ALGOS, TABLE_ALGOS, StyleBCModel, StyleBCNet
 from driverstyle.learn.networks import LaneRows, labels_under_rule, lane_loss
 from driverstyle.learn.observation import (
     episode_codes, features_from_table, has_lane_changes, lane_features_from_table, lane_labels_from_table,
-    DEFAULT_LANE_REST, open_lane_sides, shortest_lane_change_interval, since_lane_change,
+    DEFAULT_LANE_REST, open_lane_sides, shortest_interval, since_lane_change,
 )
 from driverstyle.table import table_sha256
 from driverstyle.types import IDM_COLUMNS, DriverstyleError
@@ -318,7 +318,8 @@ def train(table: pd.DataFrame, *, algo: str = "stylebc", n_styles: int | None = 
     lane_head = has_lane_changes(table) if config.lane_changes is None else config.lane_changes
     data = TrainingData.from_table(table, history=config.history, lane_head=lane_head)
     if lane_head and config.lane_rest is None:  # the rest the demonstrations show, stored with the model
-        shortest = shortest_lane_change_interval(table)
+        # From the rows kept: every change row has an accel (its next row shows the new lane).
+        shortest = shortest_interval(data.lane_since, data.lane_labels != 0)
         config = replace(config, lane_rest=DEFAULT_LANE_REST if shortest is None else shortest)
     if n_styles is not None and n_styles > len(data.episode_keys):
         # Each style vector is chosen by at least one episode; more vectors than episodes stay untrained.
