@@ -10,11 +10,17 @@ collisions.
 Then (``--rollouts N``, default 10; 0 skips it) learns Style BC and BC from the table with
 ``train``'s defaults (both with the lane-change head) and drives every driver ``N`` times on
 fresh traffic (``drive --scenario lane_changing``, other seeds than the demonstrations), the
-learned decisions applied through libsumo under SUMO's safety check. Per style it prints the
-same figures and checks Style BC's lane changes per km within ±20 % of the experts', its
-median accepted lead and lag gaps within ±15 %, the order kept and 0 collisions; BC, which has
-no style vector, is shown beside it. Each prints too its error in the paper's three
-car-following metrics (avg speed, mean gap, total distance) against the experts per style.
+learned decisions applied through libsumo under SUMO's safety check. The reference is the
+experts themselves driven on the same episodes (``drive_experts`` with each driver's true IDM
+and MOBIL parameters, the traffic identical to their clones'), not the demonstrations: the
+experts' own rate moves with the traffic by about the tolerance (aggressive 1.01 / 1.16 / 1.16
+per km on traffic seeds 0 / 500 / 1000), and the demonstrations hold 4 episodes per driver
+(9 conservative changes to take a median gap from). Per style it prints the same figures and
+checks Style BC's lane changes per km within ±20 % of those experts', its median accepted lead
+and lag gaps within ±15 %, the order kept and 0 collisions, with its rate against the
+demonstrations' beside; BC, which has no style vector, is shown beside it. Each prints too its
+error in the paper's three car-following metrics (avg speed, mean gap, total distance) against
+the experts per style.
 
 Then (``--simulate-vehicles N``, default 300; 0 skips it) Style BC's drivers of all three styles
 mixed drive ``simulate`` on a 10 km 3-lane highway at the scenario's 30 m/s limit (N cars,
@@ -97,31 +103,52 @@ def _print_rows(rows: list[dict]) -> None:
               f"{gap(r['lead_gap'], 10)}{gap(r['lag_gap'], 9)}{r['right_lane_share']:>12.0%}{r['collisions']:>12}")
 
 
-def _learned(table, experts: dict, args, figures: dict) -> list[str]:
+def _learned(table, demonstrated: dict, args, figures: dict) -> list[str]:
     """Style BC and BC learned from ``table`` with train's defaults, each driver driven
-    ``args.rollouts`` times on fresh traffic; the checks of the module docstring."""
-    from driverstyle.drive import drive
+    ``args.rollouts`` times on fresh traffic, and the experts themselves (their true IDM and
+    MOBIL parameters) on the same episodes; the checks of the module docstring, against those
+    experts."""
+    from driverstyle.drive import drive, drive_experts
+    from driverstyle.lanes import lane_change_params
     from driverstyle.learn.recipe import default_config, learn
 
     failures = []
+    # Other seeds than the demonstrations' (generate's episode seeds come from --seed).
+    rollout_seed = args.seed + 1000 if args.rollout_seed is None else args.rollout_seed
+    matched = None
     for algo in ("stylebc", "bc"):
         start = time.perf_counter()
         given = {} if args.prior is None else {"prior": args.prior}
         model = learn(table, algo=algo, config=default_config(table, algo=algo, **given), progress=False)
         trained = time.perf_counter() - start
-        # Other seeds than the demonstrations' (generate's episode seeds come from --seed).
         result = drive(model, all_drivers=True, scenario="lane_changing", episodes=args.rollouts, duration=args.duration,
-                       seed=args.seed + 1000 if args.rollout_seed is None else args.rollout_seed, progress=False)
+                       seed=rollout_seed, progress=False)
+        if matched is None:
+            # The reference: the experts in the very traffic their clones met (the episodes'
+            # seeds follow the driver's place in the model, the same in both models).
+            clock = time.perf_counter()
+            matched = drive_experts(model, list(model.driver_ids), scenario="lane_changing", episodes=args.rollouts,
+                                    duration=args.duration, seed=rollout_seed, lane_change=lane_change_params(table))
+            expert_rows = lane_change_stats(matched.table, by="style")
+            figures["experts_matched"] = expert_rows
+            experts = {r["group"]: r for r in expert_rows}
+            if not args.json:
+                print(f"\nexperts on the clones' episodes ({args.rollouts} x {args.duration:g} s per driver, seeds from {rollout_seed}; "
+                      f"{time.perf_counter() - clock:.0f} s), {matched.collisions} collisions:")
+                _print_rows(expert_rows)
+            if matched.collisions:
+                failures.append(f"experts: {matched.collisions} collision(s) on the rollout episodes")
         rows = lane_change_stats(result.table, by="style")
         figures[algo] = rows
-        following = _car_following_errors(table, result.table)
+        following = _car_following_errors(matched.table, result.table)
         figures[f"{algo}_car_following"] = following
+        figures[f"{algo}_car_following_vs_demonstrations"] = _car_following_errors(table, result.table)
         if not args.json:
             print(f"\n{algo} ({model.config.prior} prior, lane-change head {'on' if model.has_lane_head else 'off'}; trained in {trained:.0f} s), "
                   f"{args.rollouts} rollouts x {args.duration:g} s per driver on fresh traffic ({time.perf_counter() - start - trained:.0f} s), "
                   f"{result.collisions} collisions:")
             _print_rows(rows)
-            print("  the paper's car-following metrics (Table 2), learned against the experts per style: "
+            print("  the paper's car-following metrics (Table 2), learned against the experts on the same episodes, per style: "
                   + "; ".join(f"{r['group']} avg speed {r['avg_speed']:+.1%}, mean gap {r['mean_gap']:+.1%}, distance {r['total_distance']:+.1%}"
                               for r in following))
         if result.collisions:
@@ -131,6 +158,10 @@ def _learned(table, experts: dict, args, figures: dict) -> list[str]:
         if args.simulate_vehicles:
             failures += _simulate_mixed(model, args, figures)
         by = {r["group"]: r for r in rows}
+        if not args.json:
+            print("  against the demonstrations instead (other traffic, 4 episodes per driver): "
+                  + "; ".join(f"{style} {by[style]['per_km'] / d['per_km'] - 1:+.0%} per km" for style, d in demonstrated.items()
+                              if style in by and d["per_km"] > 0))
         for style, expert in experts.items():
             mine = by.get(style)
             if mine is None:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 from collections import deque
+from collections.abc import Mapping
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -23,7 +24,7 @@ from driverstyle.scenario import DEFAULT_SCENARIO, EpisodeSpec, load_scenario
 from driverstyle.sim.base import FollowerState, run_episode
 from driverstyle.lane_safety import safe_lane_requests
 from driverstyle.sim.sumo import SumoSim
-from driverstyle.types import POLICY_VTYPE_IDM, DriverstyleError, IDMParams, UnknownDriverError
+from driverstyle.types import POLICY_VTYPE_IDM, DriverstyleError, IDMParams, LaneChangeParams, UnknownDriverError
 
 
 
@@ -170,16 +171,21 @@ def population_drivers(model, drivers) -> list[str]:
     return [str(d) for d, i in zip(drivers, model.lookup(drivers)) if i < 0]
 
 
-def rollout_episodes(model, drivers: list[str], sc, *, episodes: int, duration: float, seed: int):
+def rollout_episodes(model, drivers: list[str], sc, *, episodes: int, duration: float, seed: int,
+                     lane_change: Mapping[str, LaneChangeParams | None] | None = None):
     """(driver id, episode number, seed, ego IDM, spec) of every rollout; the seeds depend on the
-    driver's place in the model, so a driver meets the same traffic whoever else is driven."""
+    driver's place in the model, so a driver meets the same traffic whoever else is driven.
+    ``lane_change`` gives drivers MOBIL's parameters for a SUMO-driven ego (the traffic drawn is
+    the same with or without them)."""
+    lane_change = lane_change or {}
     for driver_id in drivers:
         d_index = seed_index(model, driver_id)
         truth = model.idm_params.get(driver_id)
         idm = IDMParams.from_columns(truth) if truth else POLICY_VTYPE_IDM
         for k in range(episodes):
             ep_seed = episode_seed(seed, d_index, k)
-            spec = sc.sample_episode(np.random.default_rng(ep_seed), ego_idm=idm, duration=duration, seed=ep_seed)
+            spec = sc.sample_episode(np.random.default_rng(ep_seed), ego_idm=idm, duration=duration, seed=ep_seed,
+                                     ego_lane_change=lane_change.get(driver_id))
             yield driver_id, k, ep_seed, idm, spec
 
 
@@ -231,17 +237,22 @@ def drive(
 
 
 def drive_experts(
-    model, drivers: list[str], *, scenario: str = DEFAULT_SCENARIO, episodes: int = 5, duration: float = 20.0, seed: int = 1
+    model, drivers: list[str], *, scenario: str = DEFAULT_SCENARIO, episodes: int = 5, duration: float = 20.0, seed: int = 1,
+    lane_change: Mapping[str, LaneChangeParams | None] | None = None,
 ) -> DriveResult:
     """The same episodes as :func:`drive`, the ego driven by SUMO's IDM with each driver's true
-    parameters (those the model kept from its ``generate`` table): the reference a clone meets."""
+    parameters (those the model kept from its ``generate`` table): the reference a clone meets.
+    In a scenario where the ego may change lanes, ``lane_change`` gives each driver's true MOBIL
+    parameters (:func:`~driverstyle.lanes.lane_change_params` of the table; a driver without
+    them keeps its lane), so the experts change lanes in the clones' traffic."""
     sc, duration = checked_scenario(model, scenario, duration, episodes, 1)
     missing = [d for d in drivers if d not in model.idm_params]
     if missing:
         raise DriverstyleError(f"the model does not know the true IDM parameters of {', '.join(missing[:5])}")
     frames, collisions = [], 0
     with SumoSim(sc) as sim:
-        for driver_id, k, ep_seed, _, spec in rollout_episodes(model, drivers, sc, episodes=episodes, duration=duration, seed=seed):
+        for driver_id, k, ep_seed, _, spec in rollout_episodes(model, drivers, sc, episodes=episodes, duration=duration, seed=seed,
+                                                               lane_change=lane_change):
             rows = run_episode(sim, spec)
             collisions += int(rows["collision"].any())
             frames.append(_label(rows, {"ego": driver_id}, model, k, sc, ep_seed).drop(columns="vehicle"))

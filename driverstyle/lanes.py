@@ -172,3 +172,15 @@ def lane_change_stats(table, by: str = "style") -> list[dict]:
             "right_lane_share": float(g["right"].mean()), "collisions": int(g["collision"].sum()),
         })
     return out
+
+
+def lane_change_params(table) -> dict:
+    """Each driver's true MOBIL parameters (:class:`~driverstyle.types.LaneChangeParams`, None
+    for a driver without discretionary lane changes) from the ``lc_*`` columns of a ``generate``
+    table (their first values); empty when the table has none of them."""
+    from driverstyle.types import LC_COLUMNS, LaneChangeParams
+
+    if not all(c in table.columns for c in LC_COLUMNS):
+        return {}
+    first = table.assign(driver_id=table["driver_id"].astype(str)).groupby("driver_id")[list(LC_COLUMNS)].first()
+    return {str(d): LaneChangeParams.from_columns(row) for d, row in first.iterrows()}

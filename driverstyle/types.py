@@ -235,6 +235,13 @@ class LaneChangeParams:
         """The ``lc_*`` columns of a ``generate`` table (the driver's true parameters)."""
         return {f"lc_{f.name}": float(getattr(self, f.name)) for f in fields(self)}
 
+    @classmethod
+    def from_columns(cls, row) -> "LaneChangeParams | None":
+        """Inverse of :meth:`as_columns`; ``row`` is a mapping with the ``lc_*`` keys, NaN (a
+        driver without discretionary lane changes) giving None."""
+        values = {f.name: float(row[f"lc_{f.name}"]) for f in fields(cls)}
+        return None if any(math.isnan(v) for v in values.values()) else cls(**values)
+
 
 #: The ``lc_*`` columns of tables from ``generate --scenario lane_changing``: each driver's true
 #: :class:`LaneChangeParams`, NaN for a driver without discretionary lane changes.

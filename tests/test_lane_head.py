@@ -332,3 +332,21 @@ def test_simulate_applies_the_heads_lane_changes_with_no_collision(stylebc, tmp_
 def test_bad_lane_head_settings_are_refused_by_name(field, value):
     with pytest.raises(DriverstyleError, match=f"{field}={value!r}"):
         TrainConfig(**{field: value})
+
+
+def test_experts_on_the_clones_episodes_are_the_demonstrations_own_drivers(recording, stylebc):
+    """drive_experts with the table's MOBIL parameters re-drives the experts: on the
+    demonstrations' own seeds it gives back their lane changes step for step; without the
+    parameters the same experts keep their lane (the benchmark's matched reference)."""
+    from driverstyle.drive import drive_experts
+    from driverstyle.lanes import lane_change_params
+
+    truth = lane_change_params(recording)
+    assert truth["keep_speed_00"] is None and truth["aggressive_00"].politeness < 0.2
+    again = drive_experts(stylebc, ["aggressive_00"], scenario="lane_changing", episodes=2, duration=30.0, seed=0, lane_change=truth).table
+    demo = recording[recording["driver_id"] == "aggressive_00"]
+    assert len(again) == len(demo) and np.flatnonzero(again["lane_change"]).tolist() == np.flatnonzero(demo["lane_change"]).tolist()
+    assert np.abs(demo["lane_change"]).sum() > 0
+    np.testing.assert_allclose(again["speed"].to_numpy(), demo["speed"].to_numpy())
+    kept = drive_experts(stylebc, ["aggressive_00"], scenario="lane_changing", episodes=2, duration=30.0, seed=0).table
+    assert not kept["lane_change"].any()
