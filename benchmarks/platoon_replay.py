@@ -14,7 +14,10 @@ position), collision-free share of chains (target 100 %), and the speed standard
 recorded vs simulated at each chain's last car (target: within a factor of 1.25 either way).
 Every replay is scored by the rule of ``driverstyle.segments`` (a collision never lowers an error).
 
-    python benchmarks/platoon_replay.py [--model M.pt] [--profiles P.json] [--min-overlap 10] [--no-whole]
+``--validation`` runs the same on the validation split (the first 70 % of every pair split again
+in time: fit on its first 70 %, replay the rest), where settings are chosen; never on the test.
+
+    python benchmarks/platoon_replay.py [--model M.pt] [--profiles P.json] [--min-overlap 10] [--no-whole] [--validation]
 """
 
 from __future__ import annotations
@@ -62,13 +65,19 @@ def _compare(test, model, idm: dict, min_overlap: float) -> dict:
 
 
 def run(*, ngsim: Path = DEFAULT_NGSIM, model: Path | None = None, profiles: Path | None = None,
-        min_overlap: float = MIN_OVERLAP, whole: bool = True) -> dict:
+        min_overlap: float = MIN_OVERLAP, whole: bool = True, validation: bool = False) -> dict:
     """The figures above as a dict: ``split`` (chains of the last 30 %), ``whole`` (whole chains;
     with ``whole``, or when the split leaves fewer than :data:`MIN_CHAINS` chains), timings.
     ``model``/``profiles``: a trained model and profiles.json of the first 70 % (else trained and
-    calibrated here)."""
+    calibrated here). ``validation``: the same on the first 70 % alone (its first 70 % fits, the
+    rest is replayed; ``model``/``profiles`` then of that first 49 %), the split to choose
+    settings on."""
     table = import_ngsim(ngsim).table
     fit, test = time_split(table, 0.7)
+    if validation:
+        # Settings are chosen here, never on the test part: the first 70 % split again in time.
+        table = fit
+        fit, test = time_split(fit, 0.7)
     timings = {}
     t0 = time.perf_counter()
     learned = load(model) if model else learn(fit, progress=False)
@@ -77,8 +86,9 @@ def run(*, ngsim: Path = DEFAULT_NGSIM, model: Path | None = None, profiles: Pat
     idm = load_profiles(profiles) if profiles else {p.driver_id: p.idm for p in calibrate(fit, workers=2, progress=False)}
     timings["idm"] = time.perf_counter() - t0
     out = {"min_overlap": min_overlap, "drivers": int(table["driver_id"].nunique()),
-           "model": str(model) if model else "default train on the first 70 %",
-           "profiles": str(profiles) if profiles else "default calibrate on the first 70 %"}
+           "model": str(model) if model else f"default train on the first {'49' if validation else '70'} %",
+           "profiles": str(profiles) if profiles else f"default calibrate on the first {'49' if validation else '70'} %",
+           "validation": validation}
     split_chains = len(find_chains(test, min_overlap=min_overlap))
     if split_chains >= MIN_CHAINS:
         t0 = time.perf_counter()
@@ -128,11 +138,15 @@ def main() -> None:
     ap.add_argument("--profiles", type=Path, default=None, help="profiles.json calibrated on the first 70 %% (default: calibrate)")
     ap.add_argument("--min-overlap", type=float, default=MIN_OVERLAP)
     ap.add_argument("--no-whole", action="store_true", help="only the last 30 %% (unless it has too few chains)")
+    ap.add_argument("--validation", action="store_true",
+                    help="the validation split instead: fit on the first 70 %% of the first 70 %% of every pair, replay the rest of the first 70 %%")
     ap.add_argument("--json", type=Path, default=None, help="also write the figures here")
     args = ap.parse_args()
-    out = run(ngsim=args.ngsim, model=args.model, profiles=args.profiles, min_overlap=args.min_overlap, whole=not args.no_whole)
+    out = run(ngsim=args.ngsim, model=args.model, profiles=args.profiles, min_overlap=args.min_overlap, whole=not args.no_whole,
+              validation=args.validation)
     print(f"NGSIM I-80: {out['drivers']} drivers; model: {out['model']}; IDM: {out['profiles']}")
-    show("Platoon replay over the last 30 % of every pair", out["split"])
+    show("Platoon replay over the validation stretch (49–70 % of every pair)" if args.validation else
+         "Platoon replay over the last 30 % of every pair", out["split"])
     if "whole" in out:
         show("Platoon replay of the whole chains", out["whole"])
     print("\ntimings: " + ", ".join(f"{k} {v:.0f} s" for k, v in out["timings"].items()))
