@@ -314,8 +314,10 @@ def learned_lane_changes(model, sim, tracked, state, rows: np.ndarray, features:
     from, and the neighbours on both sides (:meth:`NetworkSim.neighbours`), in the same scaled
     world (gaps and relative speeds × ``k``, the speed-limit transfer). The draw
     (:meth:`StyleBCModel.decide_lane_changes`) is one per step, at the model's dt, as the head's
-    probabilities are per step. A decision is asked of SUMO only where MOBIL's safety criterion
-    holds (:func:`~driverstyle.lane_safety.safe_lane_requests`); SUMO executes it where it causes no
+    probabilities are per step, among the sides MOBIL's safety criterion leaves open in real
+    units (the head's ``rule_inputs``), so that a drawn change is one the check after it passes.
+    A decision is asked of SUMO only where that criterion holds
+    (:func:`~driverstyle.lane_safety.safe_lane_requests`); SUMO executes it where it causes no
     immediate collision (:data:`~driverstyle.sim.sumo.LANE_CHANGE_MODE_LEARNED`), and keeps the
     strategic changes a route needs; the vehicles' speeds stay the policy's."""
     from driverstyle.learn.observation import LANE_INPUT_COLUMNS, lane_features_from_arrays
@@ -331,11 +333,15 @@ def learned_lane_changes(model, sim, tracked, state, rows: np.ndarray, features:
         for c in LANE_INPUT_COLUMNS:
             columns[c][which] = found[c]
     flags = {lane_exists_column(side) for side in LANE_SIDES}
+    real = np.column_stack([columns[c] for c in LANE_INPUT_COLUMNS])
     lanes = lane_features_from_arrays(np.column_stack([columns[c] if c in flags else columns[c] * k for c in LANE_INPUT_COLUMNS]))
     with one_thread():
+        # The head draws among the sides the safety rule leaves open in real units (the unscaled
+        # gaps and speeds), those the check below passes, while its probabilities see the scaled world.
         decisions = model.decide_lane_changes(features, lanes, tracked.driver[rows] if model.uses_styles else None, rng=rng,
-                                              since_change=sim.time - tracked.changed_at[rows])
-    # Safety in real units (the unscaled gaps and speeds): a decision the experts' criterion refuses is not asked for.
+                                              since_change=sim.time - tracked.changed_at[rows],
+                                              rule_inputs=(lane_features_from_arrays(real), state.speed[rows]))
+    # Safety in real units: a decision the experts' criterion refuses is not asked for.
     decisions = safe_lane_requests(decisions, columns, state.speed[rows])
     sim.request_lane_changes(ids, decisions)
     return decisions

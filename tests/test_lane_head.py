@@ -350,3 +350,34 @@ def test_experts_on_the_clones_episodes_are_the_demonstrations_own_drivers(recor
     np.testing.assert_allclose(again["speed"].to_numpy(), demo["speed"].to_numpy())
     kept = drive_experts(stylebc, ["aggressive_00"], scenario="lane_changing", episodes=2, duration=30.0, seed=0).table
     assert not kept["lane_change"].any()
+
+
+def test_under_a_speed_limit_transfer_the_head_draws_among_the_sides_the_real_check_passes(stylebc):
+    """simulate's head sees the scaled world (gaps and speeds × k) while the adapter's safety
+    check judges real units; given ``rule_inputs`` the head opens exactly the sides the real
+    check passes. On a 13.9 m/s road (k = 2.16, to the 30 m/s the model learned on) the scaled
+    rule and the real one disagree both ways: a follower 15 m behind at the same speed is
+    refused in real units but passes scaled; one 40 m behind closing at 4 m/s passes in real
+    units but is refused scaled."""
+    from driverstyle.learn.observation import features_from_arrays, safe_lane_sides
+
+    k, speed = 2.16, np.array([10.0, 10.0])
+    real = np.full((2, len(LANE_INPUT_COLUMNS)), np.nan)
+    at = {c: i for i, c in enumerate(LANE_INPUT_COLUMNS)}
+    real[:, at["left_follower_gap"]] = [15.0, 40.0]
+    real[:, at["left_follower_rel_speed"]] = [0.0, 4.0]
+    real[:, at["left_lane_exists"]], real[:, at["right_lane_exists"]] = 1.0, 0.0
+    scaled = real.copy()
+    scaled[:, :-2] *= k
+    real, scaled = lane_features_from_arrays(real), lane_features_from_arrays(scaled)
+    assert safe_lane_sides(real, speed)[:, 0].tolist() == [False, True]
+    assert safe_lane_sides(scaled, speed * k)[:, 0].tolist() == [True, False]
+    features = features_from_arrays(speed * k, np.full(2, np.nan), np.full(2, np.nan))
+    driver = stylebc.lookup(["aggressive_00"])[0]
+    own = stylebc.lane_change_probs(features, scaled, driver)
+    judged = stylebc.lane_change_probs(features, scaled, driver, rule_inputs=(real, speed))
+    assert own[0, 1] > 0 and own[1, 1] == 0
+    assert judged[0, 1] == 0 and judged[1, 1] > 0
+    np.testing.assert_allclose(judged.sum(axis=1), 1.0)
+    with pytest.raises(DriverstyleError, match="rule_inputs"):
+        stylebc.lane_change_probs(features, scaled, driver, rule_inputs=(real[:1], speed[:1]))

@@ -164,7 +164,7 @@ class StyleBCModel:
         return self.net.has_lane_head
 
     def lane_change_probs(self, features: np.ndarray, lane_features: np.ndarray, driver_index: np.ndarray | int | None = None, *,
-                          since_change: np.ndarray | None = None) -> np.ndarray:
+                          since_change: np.ndarray | None = None, rule_inputs: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
         """Probabilities (float64, (n, 3)) of keep / left / right (:data:`LANE_CLASSES`) at this
         step, one row per vehicle: ``features`` as for :meth:`act`, ``lane_features`` the
         :func:`~driverstyle.learn.observation.lane_features_from_arrays` of the same vehicles.
@@ -172,7 +172,11 @@ class StyleBCModel:
         probabilities at the table's time step :attr:`dt`. A side whose lane does not exist has
         probability 0, and so has one the config's rules close: MOBIL's safety criterion
         (``lane_safety``) and, given ``since_change`` (s since each vehicle's last lane change;
-        inf: none), the rest after a change (``lane_rest``). ``driver_index`` as for
+        inf: none), the rest after a change (``lane_rest``). ``rule_inputs`` (lane features as
+        ``lane_features``, and speeds, m/s): what the safety rule judges instead of the head's own
+        inputs, where the two differ (``simulate``'s speed-limit transfer: the head sees the
+        scaled world, the rule the real one, as the adapter's check after it does, so that the
+        head offers only changes that can be made). ``driver_index`` as for
         :meth:`act`; a driver with a blend weight below 1 mixes its probabilities with the
         population's by that weight."""
         if not self.has_lane_head:
@@ -188,7 +192,7 @@ class StyleBCModel:
         with torch.no_grad():
             x = net.normalise_obs(torch.from_numpy(obs))
             lane_raw = torch.from_numpy(raw)
-            sides = self._open_sides(raw, obs, since_change)
+            sides = self._open_sides(raw, obs, since_change, rule_inputs)
             lane_x, mask = net.normalise_lane(lane_raw), lane_mask(lane_raw, sides=None if sides is None else torch.from_numpy(sides))
             probs = lane_log_probs(net.target.lane_logits(net.target.shared(x), lane_x), mask, net.lane_log_weights).exp()
             if rows is not None and net.style is not None and (weights > 0).any():
@@ -198,21 +202,29 @@ class StyleBCModel:
         return probs.numpy().astype(np.float64)
 
     def decide_lane_changes(self, features: np.ndarray, lane_features: np.ndarray, driver_index: np.ndarray | int | None = None, *,
-                            rng: np.random.Generator, since_change: np.ndarray | None = None) -> np.ndarray:
+                            rng: np.random.Generator, since_change: np.ndarray | None = None,
+                            rule_inputs: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
         """One lane-change decision per vehicle for this step: −1 right, 0 keep, +1 left (int64),
         drawn from :meth:`lane_change_probs` with ``rng`` (seeded by the caller). A draw, not the
         argmax: a lane change is a rare event of a few per cent per step at most, so the argmax
         would nearly always keep the lane, while the draw reproduces the learned rate per step
-        (call it once per :attr:`dt` of simulated time); ``since_change`` as there."""
-        probs = self.lane_change_probs(features, lane_features, driver_index, since_change=since_change)
+        (call it once per :attr:`dt` of simulated time); ``since_change`` and ``rule_inputs`` as there."""
+        probs = self.lane_change_probs(features, lane_features, driver_index, since_change=since_change, rule_inputs=rule_inputs)
         u = rng.random(len(probs))
         choice = (u[:, None] >= np.cumsum(probs, axis=1)).sum(axis=1).clip(max=len(LANE_CLASSES) - 1)
         return np.asarray(LANE_CLASSES, dtype=np.int64)[choice]
 
-    def _open_sides(self, lane_raw: np.ndarray, obs: np.ndarray, since_change: np.ndarray | None) -> np.ndarray | None:
+    def _open_sides(self, lane_raw: np.ndarray, obs: np.ndarray, since_change: np.ndarray | None,
+                    rule_inputs: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray | None:
         """The sides the head may choose by its config's rules (``lane_safety``, ``lane_rest``;
-        :func:`open_lane_sides`); None: every side whose lane exists."""
-        return open_lane_sides(lane_raw, obs[:, 0], since_change, safety=self.config.lane_safety, rest=self.config.lane_rest)
+        :func:`open_lane_sides`), judged on ``rule_inputs`` where given, else on the head's own
+        inputs (the current speed is the observation's first column); None: every side whose lane
+        exists."""
+        lanes, speed = (lane_raw, obs[:, 0]) if rule_inputs is None else (np.asarray(rule_inputs[0], dtype=np.float32), rule_inputs[1])
+        if lanes.shape != lane_raw.shape or np.shape(speed) != (len(lane_raw),):
+            raise DriverstyleError(f"rule_inputs must be lane features of shape {lane_raw.shape} and {len(lane_raw)} speeds; "
+                                   f"got {lanes.shape} and {np.shape(speed)}")
+        return open_lane_sides(lanes, speed, since_change, safety=self.config.lane_safety, rest=self.config.lane_rest)
 
     def observations(self, features) -> np.ndarray:
         """``features`` as the float32 (n, n_features) array the policy takes (one row: one vehicle)."""
