@@ -107,6 +107,25 @@ def test_probe_road_counts_an_eager_vtypes_changes_and_none_of_a_vtype_without_d
     assert run_probe_road(road, xml, ["eager", "never"], seed=3) == figures
 
 
+def test_a_rate_that_swings_between_runs_loses_to_a_steady_one_of_the_same_mean():
+    from driverstyle.lane_calibrate import LaneChangeTargets, lane_change_loss, rate_error
+    from driverstyle.sim.lc2013 import ProbeFigures
+
+    def run(changes, km=100.0):  # no gaps or lanes to match: the rate term alone
+        return ProbeFigures(probes=20, km=km, lane_changes=changes, lead_gaps=(), lag_gaps=(), right_lane_share=float("nan"))
+
+    target = LaneChangeTargets(lane_changes=40, km=100.0, per_km=0.4, lead_gap=float("nan"), lag_gap=float("nan"),
+                               right_lane_share=float("nan"))
+    steady, swinging = [run(38), run(42), run(40)], [run(10), run(40), run(70)]
+    assert rate_error(steady) == pytest.approx(0.0115, abs=1e-4)  # sqrt(3/2 · (2² + 2²)) / 300 km
+    assert rate_error(swinging) > 10 * rate_error(steady) and rate_error([run(40)]) == 0.0
+    pooled = ProbeFigures(probes=60, km=300.0, lane_changes=120, lead_gaps=(), lag_gaps=(), right_lane_share=float("nan"))
+    assert lane_change_loss(pooled, target) == 0.0
+    assert lane_change_loss(pooled, target, rate_error=rate_error(swinging)) > lane_change_loss(pooled, target, rate_error=rate_error(steady)) > 0
+    # Runs of unequal length are weighted by their km: the pooled rate is the ratio's centre.
+    assert rate_error([run(20, km=50.0), run(80, km=200.0)]) == pytest.approx(0.0)
+
+
 def test_bad_lc2013_parameters_are_one_line():
     from driverstyle.sim.lc2013 import lc2013_attributes
     from driverstyle.types import DriverstyleError
@@ -132,8 +151,11 @@ def test_calibrate_writes_each_drivers_lc2013_into_the_vtypes_and_resumes(tmp_pa
     kwargs = dict(workers=1, maxiter=3, popsize=4, progress=False, store=store_path(out))
     profiles = {p.driver_id: p for p in calibrate(table, **kwargs)}
     aggressive, keep = profiles["aggressive_00"], profiles["keep_speed_00"]
-    assert aggressive.lane_change["lcSpeedGain"] > 0 and aggressive.lane_change_fit["sumo_runs"] == 3
-    assert aggressive.lane_change_fit["simulated"]["km"] > 0
+    fit = aggressive.lane_change_fit
+    assert aggressive.lane_change["lcSpeedGain"] > 0 and fit["sumo_runs"] == 3 * lane_calibrate.STAGE_RUNS
+    # The chosen vType's figures pooled over its first stage's runs and the recheck's, with the rate's error over them.
+    assert fit["simulated"]["km"] > 0 and fit["simulated"]["runs"] >= 2 * lane_calibrate.STAGE_RUNS
+    assert 0 < fit["simulated"]["per_km_error"] < fit["simulated"]["per_km"]
     assert keep.lane_change == {"lcSpeedGain": 0.0, "lcCooperative": 0.0, "lcAssertive": 1.0, "lcKeepRight": 0.0}
     write_profiles(list(profiles.values()), out)
     vtypes = {v.get("id"): v for v in ET.parse(out).getroot().iter("vType")}
