@@ -14,8 +14,8 @@ learned decisions applied through libsumo under SUMO's safety check. The referen
 experts themselves driven on the same episodes (``drive_experts`` with each driver's true IDM
 and MOBIL parameters, the traffic identical to their clones'), not the demonstrations: the
 experts' own rate moves with the traffic by about the tolerance (aggressive 1.01 / 1.16 / 1.16
-per km on traffic seeds 0 / 500 / 1000), and the demonstrations hold 4 episodes per driver
-(9 conservative changes to take a median gap from). Per style it prints the same figures and
+per km on traffic seeds 0 / 500 / 1000), and the demonstrations hold few episodes per driver
+(4 by default: 9 conservative changes to take a median gap from). Per style it prints the same figures and
 checks Style BC's lane changes per km within ±20 % of those experts', its median accepted lead
 and lag gaps within ±15 %, the order kept and 0 collisions, with its rate against the
 demonstrations' beside; BC, which has no style vector, is shown beside it. Each prints too its
@@ -159,7 +159,7 @@ def _learned(table, demonstrated: dict, args, figures: dict) -> list[str]:
             failures += _simulate_mixed(model, args, figures)
         by = {r["group"]: r for r in rows}
         if not args.json:
-            print("  against the demonstrations instead (other traffic, 4 episodes per driver): "
+            print("  against the demonstrations instead (other traffic, the demonstrated episodes): "
                   + "; ".join(f"{style} {by[style]['per_km'] / d['per_km'] - 1:+.0%} per km" for style, d in demonstrated.items()
                               if style in by and d["per_km"] > 0))
         for style, expert in experts.items():

@@ -95,12 +95,14 @@ def run(*, ngsim: Path = DEFAULT_NGSIM, model: Path | None = None, profiles: Pat
         out["split"] = _compare(test, learned, idm, min_overlap)
         timings["split replay"] = time.perf_counter() - t0
     else:
-        out["split"] = {"chains": split_chains, "note": f"fewer than {MIN_CHAINS} chains in the last 30 %: whole chains replayed instead"}
+        part = "the validation stretch" if validation else "the last 30 %"
+        out["split"] = {"chains": split_chains, "note": f"fewer than {MIN_CHAINS} chains in {part}: whole chains replayed instead"}
         whole = True
     if whole:
         t0 = time.perf_counter()
         out["whole"] = _compare(table, learned, idm, min_overlap)
-        out["whole"]["note"] = "whole chains: the first 70 % of every car's stretch was training data for both models"
+        out["whole"]["note"] = ("whole chains: the first 70 % of every car's stretch" + (" of the first 70 %" if validation else "")
+                                + " was training data for both models")
         timings["whole replay"] = time.perf_counter() - t0
     out["timings"] = timings
     return out
@@ -134,10 +136,10 @@ def show(name: str, part: dict) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--ngsim", type=Path, default=DEFAULT_NGSIM)
-    ap.add_argument("--model", type=Path, default=None, help="model.pt trained on the first 70 %% (default: train one)")
-    ap.add_argument("--profiles", type=Path, default=None, help="profiles.json calibrated on the first 70 %% (default: calibrate)")
+    ap.add_argument("--model", type=Path, default=None, help="model.pt trained on the first 70 %% (of the first 70 %% with --validation; default: train one)")
+    ap.add_argument("--profiles", type=Path, default=None, help="profiles.json calibrated on the first 70 %% (of the first 70 %% with --validation; default: calibrate)")
     ap.add_argument("--min-overlap", type=float, default=MIN_OVERLAP)
-    ap.add_argument("--no-whole", action="store_true", help="only the last 30 %% (unless it has too few chains)")
+    ap.add_argument("--no-whole", action="store_true", help="only the replayed part, the last 30 %% or the validation stretch (unless it has too few chains)")
     ap.add_argument("--validation", action="store_true",
                     help="the validation split instead: fit on the first 70 %% of the first 70 %% of every pair, replay the rest of the first 70 %%")
     ap.add_argument("--json", type=Path, default=None, help="also write the figures here")

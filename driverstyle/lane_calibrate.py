@@ -139,7 +139,9 @@ def rate_error(runs: list[ProbeFigures]) -> float:
 
 def _pool(a: ProbeFigures, b: ProbeFigures) -> ProbeFigures:
     km = a.km + b.km
-    right = (a.right_lane_share * a.km + b.right_lane_share * b.km) / km if km > 0 else float("nan")
+    # A run in which no probe drove the whole road (km 0, share NaN) adds nothing to the share.
+    with_km = [f for f in (a, b) if f.km > 0]
+    right = sum(f.right_lane_share * f.km for f in with_km) / km if with_km else float("nan")
     return ProbeFigures(probes=a.probes + b.probes, km=km, lane_changes=a.lane_changes + b.lane_changes,
                         lead_gaps=a.lead_gaps + b.lead_gaps, lag_gaps=a.lag_gaps + b.lag_gaps, right_lane_share=right)
 

@@ -124,6 +124,12 @@ def test_a_rate_that_swings_between_runs_loses_to_a_steady_one_of_the_same_mean(
     assert lane_change_loss(pooled, target, rate_error=rate_error(swinging)) > lane_change_loss(pooled, target, rate_error=rate_error(steady)) > 0
     # Runs of unequal length are weighted by their km: the pooled rate is the ratio's centre.
     assert rate_error([run(20, km=50.0), run(80, km=200.0)]) == pytest.approx(0.0)
+    # A run in which no probe drove the whole road adds nothing, and leaves the right-lane share as it was.
+    from driverstyle.lane_calibrate import _pool
+
+    empty = ProbeFigures(probes=0, km=0.0, lane_changes=0, lead_gaps=(), lag_gaps=(), right_lane_share=float("nan"))
+    one = ProbeFigures(probes=20, km=100.0, lane_changes=40, lead_gaps=(), lag_gaps=(), right_lane_share=0.4)
+    assert _pool(one, empty).right_lane_share == _pool(empty, one).right_lane_share == pytest.approx(0.4)
 
 
 def test_bad_lc2013_parameters_are_one_line():

@@ -379,5 +379,34 @@ def test_under_a_speed_limit_transfer_the_head_draws_among_the_sides_the_real_ch
     assert own[0, 1] > 0 and own[1, 1] == 0
     assert judged[0, 1] == 0 and judged[1, 1] > 0
     np.testing.assert_allclose(judged.sum(axis=1), 1.0)
+    # One vehicle's inputs as a row and a number, as its features and lane features may come.
+    np.testing.assert_allclose(stylebc.lane_change_probs(features[1], scaled[1], driver, rule_inputs=(real[1], speed[1])), judged[1:], rtol=1e-5)
     with pytest.raises(DriverstyleError, match="rule_inputs"):
         stylebc.lane_change_probs(features, scaled, driver, rule_inputs=(real[:1], speed[:1]))
+
+
+def test_on_a_slow_road_simulate_asks_only_for_changes_the_real_check_passes(stylebc, tmp_path, monkeypatch):
+    """simulate's wiring of ``rule_inputs``: on a 13.9 m/s highway (the model learned at 30 m/s,
+    so its inputs are scaled by 2.16) every change the head draws already passes the safety check
+    that simulate then applies in real units (none is dropped there), and the head does draw some.
+    Without the real-unit rule the head draws among the scaled world's safe sides, some of which
+    the real check refuses."""
+    import driverstyle.lane_safety as lane_safety
+    from driverstyle.sim.network import build_highway
+    from driverstyle.simulate import assignment_from_flags, simulate
+
+    checked, real_check = [], lane_safety.safe_lane_requests
+
+    def spy(directions, neighbours, speed, **kwargs):
+        out = real_check(directions, neighbours, speed, **kwargs)
+        checked.append((np.asarray(directions).copy(), out.copy()))
+        return out
+
+    monkeypatch.setattr(lane_safety, "safe_lane_requests", spy)
+    cfg = build_highway(tmp_path / "hw", vehicles=120, length=3000.0, lanes=3, speed=13.9, depart_speed=12.0, duration=60.0, seed=1)
+    run = simulate(cfg, stylebc, tmp_path / "run", assignment=assignment_from_flags(share=1.0), record="none", progress=False)
+    drawn = np.concatenate([d for d, _ in checked])
+    kept = np.concatenate([o for _, o in checked])
+    assert run["learned_lane_changes"] and np.count_nonzero(drawn) >= 5, np.count_nonzero(drawn)
+    np.testing.assert_array_equal(kept, drawn)
+    assert run["collisions"] == 0

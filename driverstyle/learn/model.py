@@ -220,7 +220,11 @@ class StyleBCModel:
         :func:`open_lane_sides`), judged on ``rule_inputs`` where given, else on the head's own
         inputs (the current speed is the observation's first column); None: every side whose lane
         exists."""
-        lanes, speed = (lane_raw, obs[:, 0]) if rule_inputs is None else (np.asarray(rule_inputs[0], dtype=np.float32), rule_inputs[1])
+        if rule_inputs is None:
+            lanes, speed = lane_raw, obs[:, 0]
+        else:  # one vehicle's may come as a row and a number, as its lane features may
+            lanes, speed = np.asarray(rule_inputs[0], dtype=np.float32), np.atleast_1d(np.asarray(rule_inputs[1], dtype=float))
+            lanes = lanes[None, :] if lanes.ndim == 1 else lanes
         if lanes.shape != lane_raw.shape or np.shape(speed) != (len(lane_raw),):
             raise DriverstyleError(f"rule_inputs must be lane features of shape {lane_raw.shape} and {len(lane_raw)} speeds; "
                                    f"got {lanes.shape} and {np.shape(speed)}")

@@ -318,7 +318,8 @@ def train(table: pd.DataFrame, *, algo: str = "stylebc", n_styles: int | None = 
     lane_head = has_lane_changes(table) if config.lane_changes is None else config.lane_changes
     data = TrainingData.from_table(table, history=config.history, lane_head=lane_head)
     if lane_head and config.lane_rest is None:  # the rest the demonstrations show, stored with the model
-        # From the rows kept: every change row has an accel (its next row shows the new lane).
+        # From the rows kept (those with an accel): a change row always has one in generated and
+        # FCD tables (its next row shows the new lane); a change on a row without one is not counted.
         shortest = shortest_interval(data.lane_since, data.lane_labels != 0)
         config = replace(config, lane_rest=DEFAULT_LANE_REST if shortest is None else shortest)
     if n_styles is not None and n_styles > len(data.episode_keys):
