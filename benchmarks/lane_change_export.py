@@ -33,15 +33,13 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-import numpy as np
-
 import xml.etree.ElementTree as ET
 
 from driverstyle.calibrate import calibrate, write_profiles
 from driverstyle.generate import generate
 from driverstyle.lanes import lane_change_stats
 from driverstyle.scenario import load_scenario
-from driverstyle.sim.lc2013 import ProbeRoad, run_probe_road
+from driverstyle.sim.lc2013 import ProbeRoad, pool_figures, run_probe_road
 from driverstyle.table import read_table, write_table
 
 ORDER = ("aggressive", "conservative", "keep_speed")
@@ -52,14 +50,7 @@ NONE_RATE = 0.01
 
 
 def _pooled(figures: list) -> dict:
-    km = sum(f.km for f in figures)
-    changes = sum(f.lane_changes for f in figures)
-    lead = [g for f in figures for g in f.lead_gaps]
-    lag = [g for f in figures for g in f.lag_gaps]
-    median = lambda v: float(np.median(v)) if v else float("nan")  # noqa: E731 - NaN: no such change
-    right = sum(f.right_lane_share * f.km for f in figures) / km if km else float("nan")
-    return {"km": km, "lane_changes": changes, "per_km": changes / km if km else float("nan"),
-            "lead_gap": median(lead), "lag_gap": median(lag), "right_lane_share": right}
+    return pool_figures(figures).summary()
 
 
 def main() -> int:

@@ -28,12 +28,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
-from functools import reduce
 from itertools import product
 
 import numpy as np
 
-from driverstyle.sim.lc2013 import LC2013_BOUNDS, NO_LANE_CHANGES, ProbeFigures, ProbeRoad, run_probe_road
+from driverstyle.sim.lc2013 import LC2013_BOUNDS, NO_LANE_CHANGES, ProbeFigures, ProbeRoad, pool_figures, run_probe_road
 
 #: Changes per km added to both rates before their log ratio is taken: a rate near 0 is
 #: compared on the scale of a change in 20 km, not blown up.
@@ -137,15 +136,6 @@ def rate_error(runs: list[ProbeFigures]) -> float:
     return float(math.sqrt(n / (n - 1) * np.sum((changes - rate * km) ** 2)) / km.sum())
 
 
-def _pool(a: ProbeFigures, b: ProbeFigures) -> ProbeFigures:
-    km = a.km + b.km
-    # A run in which no probe drove the whole road (km 0, share NaN) adds nothing to the share.
-    with_km = [f for f in (a, b) if f.km > 0]
-    right = sum(f.right_lane_share * f.km for f in with_km) / km if with_km else float("nan")
-    return ProbeFigures(probes=a.probes + b.probes, km=km, lane_changes=a.lane_changes + b.lane_changes,
-                        lead_gaps=a.lead_gaps + b.lead_gaps, lag_gaps=a.lag_gaps + b.lag_gaps, right_lane_share=right)
-
-
 def _clip(name: str, value: float) -> float:
     lo, hi = LC2013_BOUNDS[name]
     return float(min(max(value, lo), hi))
@@ -187,10 +177,7 @@ def fit_lane_changes(target: LaneChangeTargets, vtype_for, *, road: ProbeRoad, s
                 each_run.setdefault(c, []).append(figs[i])
 
     def loss(c: tuple) -> float:
-        return lane_change_loss(pooled(c), target, rate_error=RATE_SPREAD * rate_error(each_run[c]))
-
-    def pooled(c: tuple) -> ProbeFigures:
-        return reduce(_pool, each_run[c])
+        return lane_change_loss(pool_figures(each_run[c]), target, rate_error=RATE_SPREAD * rate_error(each_run[c]))
 
     def best(n: int, among=None) -> list[tuple]:
         return sorted(among or each_run, key=lambda c: (loss(c), c))[:n]
@@ -203,10 +190,7 @@ def fit_lane_changes(target: LaneChangeTargets, vtype_for, *, road: ProbeRoad, s
     finalists = best(RECHECKED)
     measure(finalists, 2)
     chosen = best(1, among=finalists)[0]
-    fig = pooled(chosen)
-    simulated = {"lane_changes": fig.lane_changes, "km": fig.km, "per_km": fig.per_km, "per_km_error": rate_error(each_run[chosen]),
-                 "runs": len(each_run[chosen]), "lead_gap": fig.lead_gap, "lag_gap": fig.lag_gap,
-                 "right_lane_share": fig.right_lane_share}
+    simulated = {**pool_figures(each_run[chosen]).summary(), "per_km_error": rate_error(each_run[chosen]), "runs": len(each_run[chosen])}
     return {"params": _as_params(chosen), "recorded": _clean(recorded), "simulated": _clean(simulated),
             "loss": float(loss(chosen)), "sumo_runs": runs}
 

@@ -334,7 +334,8 @@ def learned_lane_changes(model, sim, tracked, state, rows: np.ndarray, features:
             columns[c][which] = found[c]
     flags = {lane_exists_column(side) for side in LANE_SIDES}
     real = np.column_stack([columns[c] for c in LANE_INPUT_COLUMNS])
-    lanes = lane_features_from_arrays(np.column_stack([columns[c] if c in flags else columns[c] * k for c in LANE_INPUT_COLUMNS]))
+    is_flag = np.array([c in flags for c in LANE_INPUT_COLUMNS])
+    lanes = lane_features_from_arrays(np.where(is_flag, real, real * np.reshape(k, (-1, 1))))  # gaps and speeds × k, flags as they are
     with one_thread():
         # The head draws among the sides the safety rule leaves open in real units (the unscaled
         # gaps and speeds), those the check below passes, while its probabilities see the scaled world.

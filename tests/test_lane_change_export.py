@@ -125,11 +125,11 @@ def test_a_rate_that_swings_between_runs_loses_to_a_steady_one_of_the_same_mean(
     # Runs of unequal length are weighted by their km: the pooled rate is the ratio's centre.
     assert rate_error([run(20, km=50.0), run(80, km=200.0)]) == pytest.approx(0.0)
     # A run in which no probe drove the whole road adds nothing, and leaves the right-lane share as it was.
-    from driverstyle.lane_calibrate import _pool
+    from driverstyle.sim.lc2013 import pool_figures
 
     empty = ProbeFigures(probes=0, km=0.0, lane_changes=0, lead_gaps=(), lag_gaps=(), right_lane_share=float("nan"))
     one = ProbeFigures(probes=20, km=100.0, lane_changes=40, lead_gaps=(), lag_gaps=(), right_lane_share=0.4)
-    assert _pool(one, empty).right_lane_share == _pool(empty, one).right_lane_share == pytest.approx(0.4)
+    assert pool_figures([one, empty]).right_lane_share == pool_figures([empty, one]).right_lane_share == pytest.approx(0.4)
 
 
 def test_bad_lc2013_parameters_are_one_line():

@@ -151,6 +151,23 @@ class ProbeFigures:
     def lag_gap(self) -> float:
         return float(np.median(self.lag_gaps)) if self.lag_gaps else float("nan")
 
+    def summary(self) -> dict:
+        """``lane_changes, km, per_km, lead_gap, lag_gap, right_lane_share`` (NaN: none)."""
+        return {"lane_changes": self.lane_changes, "km": self.km, "per_km": self.per_km, "lead_gap": self.lead_gap,
+                "lag_gap": self.lag_gap, "right_lane_share": self.right_lane_share}
+
+
+def pool_figures(figures: list[ProbeFigures]) -> ProbeFigures:
+    """One vType's figures over several runs (or several vTypes' over one): probes, km and changes
+    summed, gaps joined, the right-lane share weighted by km (a run whose probes drove no measured
+    km, share NaN, adds nothing to it)."""
+    km = sum(f.km for f in figures)
+    with_km = [f for f in figures if f.km > 0]
+    right = sum(f.right_lane_share * f.km for f in with_km) / km if with_km else float("nan")
+    return ProbeFigures(probes=sum(f.probes for f in figures), km=km, lane_changes=sum(f.lane_changes for f in figures),
+                        lead_gaps=tuple(g for f in figures for g in f.lead_gaps), lag_gaps=tuple(g for f in figures for g in f.lag_gaps),
+                        right_lane_share=right)
+
 
 def probe_routes(road: ProbeRoad, vtype_ids: list[str], *, seed: int) -> str:
     """The routes file (text) of the probe road: the background's vType, and vehicles entering at
