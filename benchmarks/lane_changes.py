@@ -32,6 +32,7 @@ lane changes the head's: per style the executed changes per km (``run.json``'s
     python benchmarks/lane_changes.py [--drivers-per-style 4] [--episodes 4] [--duration 60]
                                       [--seed 0] [--style-file F.toml] [--table OUT.parquet]
                                       [--rollouts 10] [--rollout-seed N] [--demos IN.parquet] [--prior none|idm]
+                                      [--lane-incentive on|off]
                                       [--simulate-vehicles 300] [--simulate-duration 240]
 """
 
@@ -63,6 +64,8 @@ def main() -> int:
                     help="seed of the first rollout (default --seed + 1000); another value (e.g. 500) gives validation rollouts to choose settings on")
     ap.add_argument("--demos", default=None, help="read the demonstrations from this table instead of recording them")
     ap.add_argument("--prior", choices=("none", "idm"), default=None, help="the learned policies' prior (default: train's for the table)")
+    ap.add_argument("--lane-incentive", choices=("on", "off"), default=None,
+                    help="the head's MOBIL inputs (TrainConfig.lane_incentive; default: train's), to compare on validation rollouts")
     ap.add_argument("--simulate-vehicles", type=int, default=300, help="cars on simulate's mixed-style highway (0: skip it)")
     ap.add_argument("--simulate-duration", type=float, default=240.0, help="s of simulate's mixed-style highway")
     args = ap.parse_args()
@@ -119,6 +122,8 @@ def _learned(table, demonstrated: dict, args, figures: dict) -> list[str]:
     for algo in ("stylebc", "bc"):
         start = time.perf_counter()
         given = {} if args.prior is None else {"prior": args.prior}
+        if args.lane_incentive is not None:
+            given["lane_incentive"] = args.lane_incentive == "on"
         model = learn(table, algo=algo, config=default_config(table, algo=algo, **given), progress=False)
         trained = time.perf_counter() - start
         result = drive(model, all_drivers=True, scenario="lane_changing", episodes=args.rollouts, duration=args.duration,
@@ -139,6 +144,9 @@ def _learned(table, demonstrated: dict, args, figures: dict) -> list[str]:
             if matched.collisions:
                 failures.append(f"experts: {matched.collisions} collision(s) on the rollout episodes")
         rows = lane_change_stats(result.table, by="style")
+        for r in rows:  # the draws' expected requests per km: the count's mean, without its counting spread
+            drivers = [d for d in result.expected_lane_changes if (model.driver_styles.get(d) or "") == r["group"]]
+            r["expected_per_km"] = sum(result.expected_lane_changes[d] for d in drivers) / r["km"] if drivers and r["km"] else None
         figures[algo] = rows
         following = _car_following_errors(matched.table, result.table)
         figures[f"{algo}_car_following"] = following
@@ -148,6 +156,8 @@ def _learned(table, demonstrated: dict, args, figures: dict) -> list[str]:
                   f"{args.rollouts} rollouts x {args.duration:g} s per driver on fresh traffic ({time.perf_counter() - start - trained:.0f} s), "
                   f"{result.collisions} collisions:")
             _print_rows(rows)
+            print("  expected learned requests per km (the draws' probabilities summed; the count's mean): "
+                  + "; ".join(f"{r['group']} {r['expected_per_km']:.2f}" for r in rows if r.get("expected_per_km") is not None))
             print("  the paper's car-following metrics (Table 2), learned against the experts on the same episodes, per style: "
                   + "; ".join(f"{r['group']} avg speed {r['avg_speed']:+.1%}, mean gap {r['mean_gap']:+.1%}, distance {r['total_distance']:+.1%}"
                               for r in following))

@@ -13,9 +13,12 @@ lane-change mode (``driverstyle.sim.highway.lane_change_is_safe`` in highway-env
 kinematics and neighbour search) and the matched control.
 
 Prints per driver the lane changes per km (and how many changes that counts) in each simulator,
-and checks: every driver's highway-env (native) rate within ±25 % of its SUMO rate (a driver
-with no change in SUMO must make none in highway-env either), the styles' order of lane-change
-rate (aggressive > conservative > keep_speed) in both, 0 collisions. Writes ``--out``/
+and the expected learned requests per km (the controller's draws' probabilities summed over the
+episodes: the count's mean, measured without the spread of counting a few rare events; 8 episodes
+give a conservative driver 2–7 changes, where one more or less moves its rate by 15–50 %), and
+checks on that rate: every driver's highway-env (native) rate within ±25 % of its SUMO rate,
+the styles' order of lane-change rate (aggressive > conservative > keep_speed) in both, 0
+collisions; the same checks on the counted changes are printed beside. Writes ``--out``/
 ``crosscheck.json`` after every driver (a run cut short keeps what it measured). Exits 1 when a
 check fails.
 
@@ -92,12 +95,14 @@ def report(results: list[dict]) -> int:
         rate = {k: n / km for k, (n, km) in sums.items()}
         rel = {k: "—" if rate["sumo"] == 0 else f"{rate[k] / rate['sumo'] - 1:+.0%}" for k in rate}
         cell = {k: f"{rate[k]:.2f} ({sums[k][0]} in {sums[k][1]:.0f} km)" for k in rate}
+        expected = {k: sum(r["lane_changes"][k]["expected_lane_changes"] for r in rs) / sums[k][1] for k in sums}
         print(f"{'':<43}{style:<13} {cell['sumo']:>20} {cell['native']:>20} {rel['native']:>6} {cell['highway_env']:>20} {rel['highway_env']:>6}"
-              f"   ({len(rs)} drivers)")
+              f"   ({len(rs)} drivers); expected per km {expected['sumo']:.3f} / {expected['native']:.3f} / {expected['highway_env']:.3f}")
     failures = checks(results)
     for f in failures:
         print(f"FAIL: {f}")
     print("control (matched mode):", "; ".join(checks(results, mode="highway_env")) or "every check passed")
+    print("on the changes counted instead (a few per conservative driver):", "; ".join(checks(results, rate="per_km")) or "every check passed")
     if not failures:
         print("OK: every check passed")
     return 1 if failures else 0
@@ -131,25 +136,27 @@ def _rate(f: dict) -> str:
     return "—" if f["per_km"] is None else f"{f['per_km']:.2f} ({f['lane_changes']} in {f['km']:.1f} km)"
 
 
-def checks(results: list[dict], *, mode: str = "native") -> list[str]:
+def checks(results: list[dict], *, mode: str = "native", rate: str = "expected_per_km") -> list[str]:
     """The module docstring's checks of highway-env's ``mode`` ("native" or "highway_env", the
-    matched control) against SUMO."""
+    matched control) against SUMO, on each driver's ``rate``: "expected_per_km" (the expected
+    learned requests per km) or "per_km" (the changes counted)."""
     from driverstyle.crosscheck import lane_change_order
 
     failures = []
     for r in results:
         s, h = r["lane_changes"]["sumo"], r["lane_changes"][mode]
-        if s["lane_changes"] == 0:
-            if h["lane_changes"]:
-                failures.append(f"{r['driver_id']}: {h['lane_changes']} lane change(s) in highway-env, none in SUMO")
-        elif not abs(h["per_km"] / s["per_km"] - 1) <= TOLERANCE:
-            failures.append(f"{r['driver_id']} ({r['style']}): {h['per_km']:.2f} lane changes/km in highway-env, "
-                            f"not within {TOLERANCE:.0%} of its {s['per_km']:.2f} in SUMO ({h['lane_changes']} and {s['lane_changes']} changes)")
+        counts = f"({h['lane_changes']} and {s['lane_changes']} changes)"
+        if not s[rate]:
+            if h[rate]:
+                failures.append(f"{r['driver_id']}: {h[rate]:.3f} lane changes/km in highway-env, none in SUMO {counts}")
+        elif not abs(h[rate] / s[rate] - 1) <= TOLERANCE:
+            failures.append(f"{r['driver_id']} ({r['style']}): {h[rate]:.2f} lane changes/km ({rate}) in highway-env, "
+                            f"not within {TOLERANCE:.0%} of its {s[rate]:.2f} in SUMO {counts}")
     for name in ("sumo", mode):
         means = {}
         for r in results:
             if r["style"]:
-                means.setdefault(r["style"], []).append(r["lane_changes"][name]["per_km"] or 0.0)
+                means.setdefault(r["style"], []).append(r["lane_changes"][name][rate] or 0.0)
         present = [st for st in ORDER if st in means]
         for faster, slower in zip(present, present[1:]):
             if not np.mean(means[faster]) > np.mean(means[slower]):

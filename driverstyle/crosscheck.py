@@ -128,9 +128,12 @@ def crosscheck(
             with sim_class(sc) as sim:
                 parts = []
                 counts = dict.fromkeys(LANE_REQUEST_COUNTS, 0)
+                expected = 0.0
                 for _, k, ep_seed, _, spec in rollout_episodes(model, [driver_id], sc, episodes=episodes, duration=duration, seed=seed):
                     # drive's controller for the episode: the same lane-change draws in every simulator.
-                    rows = run_episode(sim, spec, controller=episode_controller(model, index, ep_seed))
+                    controller = episode_controller(model, index, ep_seed)
+                    rows = run_episode(sim, spec, controller=controller)
+                    expected += controller.expected_lane_changes
                     parts.append(rows.assign(driver_id=driver_id, episode_id=f"{driver_id}/ep{k:03d}/{sim.name}", source=sim.name,
                                              style=model.driver_styles.get(driver_id) or ""))
                     for key in counts:
@@ -139,7 +142,8 @@ def crosscheck(
                         native["clipped_commands"] += sim.clipped_commands
                         native["floored_commands"] += sim.floored_commands
                         native["simulation_hz"] = sim.simulation_hz
-                requests[sim.name] = counts
+                requests[sim.name] = counts if sim.name != SumoSim.name else {}
+                requests[sim.name]["expected_lane_changes"] = expected
                 rows_by_sim[sim.name] = pd.concat(parts, ignore_index=True).drop(columns="vehicle")
         frames += list(rows_by_sim.values())
 
@@ -155,7 +159,7 @@ def crosscheck(
         lane_changes = {}
         if sc.ego_lane_changes:
             lane_changes = {"lane_changes": {
-                key: {**_lane_figures(rows_by_sim[name]), **({} if name == SumoSim.name else requests[name])}
+                key: _lane_figures(rows_by_sim[name], requests[name])
                 for key, name in (("sumo", SumoSim.name), ("highway_env", matched_name), ("native", native_name))
             }}
         results.append({
@@ -183,14 +187,20 @@ def crosscheck(
 LANE_REQUEST_COUNTS = ("lane_change_requests", "learned_lane_changes", "refused_lane_changes")
 
 
-def _lane_figures(rows: pd.DataFrame) -> dict:
+def _lane_figures(rows: pd.DataFrame, requests: dict) -> dict:
     """One driver's lane-change figures in one simulator (:func:`driverstyle.lanes.lane_change_stats`
     over its free episodes): ``per_km``, ``lane_changes``, ``left``, ``right``, ``km``,
     ``lead_gap``/``lag_gap`` (median accepted, m; None where no change had one) and
-    ``right_lane_share``."""
+    ``right_lane_share``; with the controller's ``requests`` (``expected_lane_changes``, and
+    highway-env's :data:`LANE_REQUEST_COUNTS`) and ``expected_per_km``: the expected learned
+    requests per km, the rate the driver's draws realise (the count's mean, with a far smaller
+    spread over a few episodes than a count of a few changes)."""
     (stats,) = lane_change_stats(rows, by="driver_id")
     keys = ("per_km", "lane_changes", "left", "right", "km", "lead_gap", "lag_gap", "right_lane_share")
-    return {k: (None if isinstance(stats[k], float) and not np.isfinite(stats[k]) else stats[k]) for k in keys}
+    out = {k: (None if isinstance(stats[k], float) and not np.isfinite(stats[k]) else stats[k]) for k in keys}
+    out.update(requests)
+    out["expected_per_km"] = requests["expected_lane_changes"] / stats["km"] if stats["km"] else None
+    return out
 
 
 def lane_change_order(results: list[dict], simulator: str) -> list[str]:
@@ -211,15 +221,22 @@ def _format_lane_changes(results: list[dict]) -> list[str]:
     def rate(f):
         return "—" if f["per_km"] is None else f"{f['per_km']:.2f} ({f['lane_changes']})"
 
+    def expected(f):
+        return "—" if f.get("expected_per_km") is None else f"{f['expected_per_km']:.2f}"
+
     lines = ["lane changes per km (count) in the free episodes, the learned decisions applied (those MOBIL's safety criterion "
              "passes): SUMO by changeLaneRelative under its learned lane-change mode, highway-env by its LANE_LEFT/LANE_RIGHT "
              "meta-actions under the same check (driverstyle.sim.highway.lane_change_is_safe)",
-             f"{'driver':<18} {'SUMO':>12} {'native':>12} {'Δ':>6} {'matched':>12} {'Δ':>6} {'refused native/matched':>23}"]
+             "; expected: the expected learned requests per km (the draws' probabilities summed, the count's mean)",
+             f"{'driver':<18} {'SUMO':>12} {'native':>12} {'Δ':>6} {'matched':>12} {'Δ':>6} {'refused native/matched':>23}"
+             f" {'expected SUMO':>14} {'native':>7} {'Δ':>6} {'matched':>7} {'Δ':>6}"]
     for r in results:
         lc = r["lane_changes"]
         s, n, m = lc["sumo"], lc["native"], lc["highway_env"]
         lines.append(f"{r['driver_id']:<18} {rate(s):>12} {rate(n):>12} {rel(s['per_km'], n['per_km']):>6} "
-                     f"{rate(m):>12} {rel(s['per_km'], m['per_km']):>6} {n['refused_lane_changes']:>11}/{m['refused_lane_changes']:<11}")
+                     f"{rate(m):>12} {rel(s['per_km'], m['per_km']):>6} {n['refused_lane_changes']:>11}/{m['refused_lane_changes']:<11}"
+                     f" {expected(s):>14} {expected(n):>7} {rel(s['expected_per_km'], n['expected_per_km']):>6}"
+                     f" {expected(m):>7} {rel(s['expected_per_km'], m['expected_per_km']):>6}")
     lines.append(f"style order by lane changes per km: SUMO {' < '.join(lane_change_order(results, 'sumo'))}; "
                  f"highway-env native {' < '.join(lane_change_order(results, 'native'))}; "
                  f"matched {' < '.join(lane_change_order(results, 'highway_env'))}")

@@ -11,7 +11,7 @@ from __future__ import annotations
 import hashlib
 from collections import deque
 from collections.abc import Mapping
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import pandas as pd
@@ -19,10 +19,10 @@ from tqdm.auto import tqdm
 
 from driverstyle.generate import episode_seed
 from driverstyle.learn.inference import MeanPolicy, one_thread
-from driverstyle.learn.observation import LANE_INPUT_COLUMNS, features_from_arrays, lane_features_from_arrays
+from driverstyle.learn.observation import LANE_INPUT_COLUMNS, draw_lane_changes, features_from_arrays, lane_features_from_arrays
 from driverstyle.scenario import DEFAULT_SCENARIO, EpisodeSpec, load_scenario
 from driverstyle.sim.base import FollowerState, run_episode
-from driverstyle.lane_safety import safe_lane_requests
+from driverstyle.lane_safety import safe_lane_requests, safe_sides
 from driverstyle.sim.sumo import SumoSim
 from driverstyle.types import POLICY_VTYPE_IDM, DriverstyleError, IDMParams, LaneChangeParams, UnknownDriverError
 
@@ -47,6 +47,11 @@ class PolicyController:
         self._lane_seen: np.ndarray | None = None
         self._t_seen = -np.inf
         self._changed_at: np.ndarray | None = None
+        # The expected number of learned lane-change requests so far, summed over the vehicles
+        # and steps (each step's left and right probabilities where the safety rule passes the
+        # side): the count's compensator, whose mean is the count's and whose spread over episodes
+        # is far smaller than that of a count of a few rare changes.
+        self.expected_lane_changes = 0.0
         self.driver_index = np.asarray(driver_index, dtype=np.int64)
         self.sample = sample
         self.rng = rng
@@ -93,9 +98,11 @@ class PolicyController:
             self._changed_at[lane != self._lane_seen] = self._t_seen
         self._lane_seen, self._t_seen = lane.copy(), state.t
         with one_thread():
-            decisions = self.model.decide_lane_changes(self._features, lanes, self.driver_index if self.model.uses_styles else None, rng=self.lane_rng,
-                                                       since_change=state.t - self._changed_at)
-        return safe_lane_requests(decisions, state.neighbours, state.speed)  # the experts' safety criterion
+            probs = self.model.lane_change_probs(self._features, lanes, self.driver_index if self.model.uses_styles else None,
+                                                 since_change=state.t - self._changed_at)
+        safe = safe_sides(state.neighbours, state.speed)  # the experts' safety criterion
+        self.expected_lane_changes += float((probs[:, 1] * safe["left"] + probs[:, 2] * safe["right"]).sum())
+        return safe_lane_requests(draw_lane_changes(probs, self.lane_rng), state.neighbours, state.speed)
 
 
 def episode_controller(model, driver_index: np.ndarray, ep_seed: int, *, sample: bool = False) -> PolicyController:
@@ -137,6 +144,10 @@ def _with_controlled(spec: EpisodeSpec, idm: IDMParams, n_controlled: int) -> tu
 class DriveResult:
     table: pd.DataFrame
     collisions: int  # controlled vehicles that collided
+    # Per ego driver, the learned lane-change requests its episodes' controllers expected
+    # (PolicyController.expected_lane_changes, over every vehicle an episode controlled); empty
+    # for the experts and for a model without the lane-change head.
+    expected_lane_changes: dict[str, float] = field(default_factory=dict)
 
 
 def _label(rows: pd.DataFrame, who: dict[str, str], model, k: int, scenario, seed: int) -> pd.DataFrame:
@@ -220,7 +231,7 @@ def drive(
     """
     sc, duration = checked_scenario(model, scenario, duration, episodes, controlled)
     drivers = choose_drivers(model, driver=driver, style=style, all_drivers=all_drivers)
-    frames, collisions = [], 0
+    frames, collisions, expected = [], 0, {}
     with SumoSim(sc) as sim, tqdm(total=len(drivers) * episodes, desc="drive", unit="episode", disable=None if progress else True) as bar:
         for driver_id, k, ep_seed, idm, spec in rollout_episodes(model, drivers, sc, episodes=episodes, duration=duration, seed=seed):
             spec, tracked = _with_controlled(spec, idm, controlled)
@@ -230,10 +241,12 @@ def drive(
             index = model.lookup(ids)
             controller = episode_controller(model, index, ep_seed, sample=sample)
             rows = run_episode(sim, spec, tracked=tracked, controller=controller)
+            if controller.lane_rng is not None:
+                expected[driver_id] = expected.get(driver_id, 0.0) + controller.expected_lane_changes
             collisions += int(rows.groupby("vehicle")["collision"].any().sum())
             frames.append(_label(rows, dict(zip(tracked, ids)), model, k, sc, ep_seed).drop(columns="vehicle"))
             bar.update()
-    return DriveResult(pd.concat(frames, ignore_index=True), collisions)
+    return DriveResult(pd.concat(frames, ignore_index=True), collisions, expected)
 
 
 def drive_experts(

@@ -18,7 +18,7 @@ REFERENCE_IDM = dict(accel=1.5, decel=2.5, tau=1.5, min_gap=2.5, delta=4.0)  # m
 MAX_BRAKING_IMPOSED = 2.0
 
 
-def _imposed_braking(speed: np.ndarray, gap: np.ndarray, leader_speed: np.ndarray) -> np.ndarray:
+def interaction_braking(speed: np.ndarray, gap: np.ndarray, leader_speed: np.ndarray) -> np.ndarray:
     """The braking (m/s², ≥ 0) :data:`REFERENCE_IDM`'s interaction term asks of a driver at
     ``speed`` behind a leader at ``leader_speed`` ``gap`` m ahead (NaN gap: none, 0): a·(s*/s)²,
     MOBIL's "imposed" deceleration without the free-road term, which a lane change leaves as it was."""
@@ -47,8 +47,8 @@ def safe_sides(neighbours: dict[str, np.ndarray], speed: np.ndarray, *,
         with np.errstate(invalid="ignore"):
             room = ~(lead_gap <= 0) & ~(lag_gap <= 0)  # NaN (no neighbour) is room
         out[side] = (room & np.asarray(neighbours[lane_exists_column(side)], dtype=bool)
-                     & (_imposed_braking(lag_speed, lag_gap, speed) <= max_braking_imposed)
-                     & (_imposed_braking(speed, lead_gap, lead_speed) <= max_braking_imposed))
+                     & (interaction_braking(lag_speed, lag_gap, speed) <= max_braking_imposed)
+                     & (interaction_braking(speed, lead_gap, lead_speed) <= max_braking_imposed))
     return out
 
 

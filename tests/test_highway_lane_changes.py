@@ -114,7 +114,7 @@ def test_crosscheck_on_lane_changing_writes_the_lane_change_rates(tmp_path, caps
                      seed=0, progress=False).table
     model = train(demos, config=TrainConfig(shared_sizes=(16,), policy_sizes=(16,), epochs=3, seed=0), progress=False)
     assert model.has_lane_head
-    results, rows = crosscheck(model, scenario="lane_changing", episodes=1, duration=12.0, progress=False)
+    results, rows = crosscheck(model, scenario="lane_changing", episodes=1, duration=30.0, progress=False)
     (r,) = json.loads(write_crosscheck(results, rows, tmp_path).read_text())
     lc = r["lane_changes"]
     assert set(lc) == {"sumo", "highway_env", "native"}
@@ -124,6 +124,19 @@ def test_crosscheck_on_lane_changing_writes_the_lane_change_rates(tmp_path, caps
         assert figures["km"] > 0.25 and figures["per_km"] == pytest.approx(figures["lane_changes"] / figures["km"])
     for name in ("highway_env", "native"):
         assert lc[name]["learned_lane_changes"] <= lc[name]["lane_change_requests"]
+    # The expected requests: the controller's left/right probabilities where the safety rule
+    # passes the side, summed over the steps it drove; here recomputed from SUMO's rows.
+    from driverstyle.lane_safety import safe_sides
+    from driverstyle.learn.observation import features_from_table, lane_features_from_table, since_lane_change
+    from driverstyle.types import LANE_CHANGE_COLUMNS
+
+    sumo_rows = rows[rows["source"] == "sumo"].reset_index(drop=True)
+    probs = model.lane_change_probs(features_from_table(sumo_rows, history=model.config.history), lane_features_from_table(sumo_rows),
+                                    model.lookup(sumo_rows["driver_id"]), since_change=since_lane_change(sumo_rows))
+    safe = safe_sides({c: sumo_rows[c].to_numpy(dtype=float) for c in LANE_CHANGE_COLUMNS}, sumo_rows["speed"].to_numpy())
+    assert lc["sumo"]["expected_lane_changes"] == pytest.approx(float((probs[:, 1] * safe["left"] + probs[:, 2] * safe["right"]).sum()), rel=1e-3)
+    for figures in lc.values():
+        assert figures["expected_lane_changes"] > 0 and figures["expected_per_km"] == pytest.approx(figures["expected_lane_changes"] / figures["km"])
     for stats in (r["sumo"], r["highway_env"], r["native"]["highway_env"]):
         assert stats["collisions"] == 0
     printed = format_crosscheck(results)

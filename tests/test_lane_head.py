@@ -12,7 +12,8 @@ import pytest
 
 from driverstyle.learn.model import TrainConfig, load, save
 from driverstyle.learn.observation import (
-    LANE_CLASSES, LANE_INPUT_COLUMNS, features_from_table, has_lane_changes, lane_features_from_arrays, lane_features_from_table,
+    LANE_CLASSES, LANE_INCENTIVE_NAMES, LANE_INPUT_COLUMNS, features_from_arrays, features_from_table, has_lane_changes,
+    lane_features_from_arrays, lane_features_from_table,
 )
 from driverstyle.learn.train import train
 from driverstyle.types import DriverstyleError, TableError
@@ -130,9 +131,15 @@ def test_the_head_rests_after_a_lane_change(recording, stylebc):
     intervals = {}
     for rest in (0.0, 5.0):
         model = replace(stylebc, config=replace(stylebc.config, lane_rest=rest))
-        table = drive(model, driver=aggressive, scenario="lane_changing", episodes=3, duration=40.0, seed=1000, progress=False).table
+        result = drive(model, driver=aggressive, scenario="lane_changing", episodes=3, duration=40.0, seed=1000, progress=False)
+        table = result.table
         gaps = since_lane_change(table)[table["lane_change"].fillna(0).to_numpy() != 0]
         intervals[rest] = gaps[np.isfinite(gaps)]
+        # The controllers' expected requests: the count's mean (a Poisson-like count within a few
+        # standard deviations of it), per ego driver.
+        (expected,) = result.expected_lane_changes.values()
+        assert list(result.expected_lane_changes) == [aggressive] and expected > 0
+        assert abs(int((table["lane_change"].fillna(0) != 0).sum()) - expected) <= 4 * np.sqrt(expected) + 2
     assert (intervals[0.0] < 5.0).any(), "without a rest the driver must change twice within 5 s for this test to mean anything"
     assert not (intervals[5.0] < 5.0).any()
 
@@ -175,6 +182,59 @@ def test_heads_written_before_the_safety_rule_load_without_it(recording, stylebc
     old = load(path)
     assert old.config.lane_safety is False and old.config.lane_rest is None
     assert load(tmp_path / "old.pt").has_lane_head
+
+
+def test_heads_written_before_the_mobil_inputs_load_with_the_neighbour_features_alone(recording, tmp_path):
+    """A head trained without the MOBIL inputs (a config with no lane_incentive: written before
+    them) loads with lane_incentive False, reads 10 inputs and gives back its probabilities; a
+    head with them reads 14, and keeps them through the model file."""
+    import torch
+
+    plain = train(recording, config=TrainConfig(**{**SMALL, "epochs": 2}, lane_incentive=False), progress=False)
+    path = tmp_path / "plain.pt"
+    save(plain, path)
+    payload = torch.load(path, weights_only=True)
+    del payload["config"]["lane_incentive"]
+    torch.save(payload, path)
+    old = load(path)
+    features, lanes = _inputs(recording)
+    assert old.config.lane_incentive is False and old.net.lane_mean.shape == (len(LANE_INPUT_COLUMNS),)
+    np.testing.assert_allclose(old.lane_change_probs(features, lanes), plain.lane_change_probs(features, lanes), atol=1e-6)
+    with_inputs = train(recording, config=TrainConfig(**{**SMALL, "epochs": 2}, lane_incentive=True), progress=False)
+    assert with_inputs.config.lane_incentive and with_inputs.net.lane_mean.shape == (len(LANE_INPUT_COLUMNS) + len(LANE_INCENTIVE_NAMES),)
+    save(with_inputs, tmp_path / "inputs.pt")
+    again = load(tmp_path / "inputs.pt")
+    assert again.config.lane_incentive
+    np.testing.assert_allclose(again.lane_change_probs(features, lanes), with_inputs.lane_change_probs(features, lanes), atol=1e-6)
+    assert not np.allclose(with_inputs.lane_change_probs(features, lanes), plain.lane_change_probs(features, lanes), atol=1e-4)
+
+
+def test_mobil_inputs_are_the_changes_gains_by_the_rules_idm():
+    """lane_incentive_features: the gain in the driver's own acceleration (leaving a slow close
+    leader for an empty lane: the whole braking it had) and its new follower's (a car 10 m behind
+    at the same speed: the braking the change imposes on it, beyond what its own leader asked),
+    bounded for a neighbour alongside, 0 where the lane does not exist."""
+    from driverstyle.lane_safety import interaction_braking
+    from driverstyle.learn.observation import CHANGER_LENGTH, INCENTIVE_BOUND, lane_incentive_features
+
+    at = {c: i for i, c in enumerate(LANE_INPUT_COLUMNS)}
+    raw = np.full((3, len(LANE_INPUT_COLUMNS)), np.nan)
+    raw[:, at["left_lane_exists"]], raw[:, at["right_lane_exists"]] = 1, [1, 1, 0]
+    raw[1, at["left_follower_gap"]], raw[1, at["left_follower_rel_speed"]] = 10.0, 0.0
+    raw[1, at["left_leader_gap"]], raw[1, at["left_leader_rel_speed"]] = 40.0, 0.0
+    raw[2, at["left_leader_gap"]], raw[2, at["left_leader_rel_speed"]] = -2.0, 0.0  # alongside
+    lanes = lane_features_from_arrays(raw)
+    obs = features_from_arrays(np.full(3, 25.0), np.full(3, 30.0), np.full(3, 22.0))  # 30 m behind a car 3 m/s slower
+    gains = lane_incentive_features(lanes, obs)
+    own_now = interaction_braking(np.array([25.0]), np.array([30.0]), np.array([22.0]))[0]
+    assert 2.0 < own_now < INCENTIVE_BOUND
+    np.testing.assert_allclose(gains[0], [own_now, 0.0, own_now, 0.0], rtol=1e-5)  # both lanes empty
+    lag_before = interaction_braking(np.array([25.0]), np.array([10.0 + CHANGER_LENGTH + 40.0]), np.array([25.0]))[0]
+    lag_after = interaction_braking(np.array([25.0]), np.array([10.0]), np.array([25.0]))[0]
+    own_after = interaction_braking(np.array([25.0]), np.array([40.0]), np.array([25.0]))[0]
+    np.testing.assert_allclose(gains[1, :2], [own_now - own_after, lag_before - min(lag_after, INCENTIVE_BOUND)], rtol=1e-5)
+    assert gains[1, 1] < -2.0  # the new follower would brake hard: MOBIL's polite drivers weigh it
+    np.testing.assert_allclose(gains[2], [own_now - INCENTIVE_BOUND, 0.0, 0.0, 0.0], rtol=1e-5)  # no right lane
 
 
 def test_controllers_count_the_rest_from_the_step_a_change_started(stylebc):
@@ -328,7 +388,8 @@ def test_simulate_applies_the_heads_lane_changes_with_no_collision(stylebc, tmp_
     assert on["collisions"] == 0 and on["teleports"] == 0
 
 
-@pytest.mark.parametrize("field, value", [("lane_rest", -1.0), ("lane_rest", True), ("lane_rest", 61.0), ("lane_safety", "yes"), ("lane_class_power", 3.0)])
+@pytest.mark.parametrize("field, value", [("lane_rest", -1.0), ("lane_rest", True), ("lane_rest", 61.0), ("lane_safety", "yes"), ("lane_incentive", 1),
+                                         ("lane_class_power", 3.0)])
 def test_bad_lane_head_settings_are_refused_by_name(field, value):
     with pytest.raises(DriverstyleError, match=f"{field}={value!r}"):
         TrainConfig(**{field: value})

@@ -96,6 +96,17 @@ class TrainConfig:
     # Without it the head, which sees no lane-change history, turns straight back (measured:
     # a quarter of its changes within 0.2 s of the one before; the experts' shortest 2 s).
     lane_rest: float | None = None
+    # The head's MOBIL inputs (observation.lane_incentive_features): per side the change's gain
+    # in the driver's own and its new follower's acceleration, by the safety rule's IDM, beside
+    # the raw gaps and speeds, so that a driver's politeness and threshold (how much of the new
+    # follower's loss it weighs, how much gain it asks) are one weighting away for c to set.
+    # Off by default: on validation rollouts (benchmarks/lane_changes.py --rollout-seed 500 / 700
+    # --rollouts 4, lane_changing seed 0; changes per km and median lag gap, aggressive /
+    # conservative) it did not do better: experts 1.17, 35 m / 0.46, 138 m and 1.06, 27 m /
+    # 0.62, 93 m; off 1.29, 77 m / 0.30, 102 m and 1.67, 49 m / 0.50, 86 m; on 1.08, 56 m /
+    # 0.30, 102 m and 1.89, 69 m / 0.55, 86 m (pooled aggressive +33 % off, +34 % on). The
+    # clones' rate moves between the two traffic seeds by more than the options differ.
+    lane_incentive: bool = False
     log_std_min: float = -5.0  # clamp of the policy's log standard deviation, normalised accel units
     log_std_max: float = 2.0
     seed: int = 0  # seeds initialisation, shuffling and the warm-up's probes
@@ -126,6 +137,8 @@ class TrainConfig:
         if self.lane_rest is not None and (isinstance(self.lane_rest, bool) or not isinstance(self.lane_rest, (int, float))
                                            or not 0.0 <= self.lane_rest <= 60.0):
             bad.append(f"lane_rest={self.lane_rest!r} (None, or seconds in [0, 60])")
+        if not isinstance(self.lane_incentive, bool):
+            bad.append(f"lane_incentive={self.lane_incentive!r} (choose True or False)")
         if not isinstance(self.lane_safety, bool):
             bad.append(f"lane_safety={self.lane_safety!r} (choose True or False)")
         if not self.log_std_min < self.log_std_max:

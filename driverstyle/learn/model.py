@@ -24,7 +24,7 @@ from driverstyle.learn.networks import (  # noqa: F401 - re-exported
     blended_policy, bounded, gaussian_nll, idm_prior_accel, lane_log_probs, lane_mask, mlp, row_state, safe_accel, style_errors,
 )
 from driverstyle.learn.observation import (
-    FEATURE_NAMES, LANE_CLASSES, LANE_INPUT_COLUMNS, episode_codes, features_from_table, lane_features_from_table, lane_labels_from_table,
+    FEATURE_NAMES, LANE_CLASSES, LANE_INPUT_COLUMNS, draw_lane_changes, episode_codes, features_from_table, lane_features_from_table, lane_labels_from_table,
     open_lane_sides, since_lane_change,
 )
 from driverstyle.types import DriverstyleError, UnknownDriverError
@@ -193,7 +193,7 @@ class StyleBCModel:
             x = net.normalise_obs(torch.from_numpy(obs))
             lane_raw = torch.from_numpy(raw)
             sides = self._open_sides(raw, obs, since_change, rule_inputs)
-            lane_x, mask = net.normalise_lane(lane_raw), lane_mask(lane_raw, sides=None if sides is None else torch.from_numpy(sides))
+            lane_x, mask = net.lane_x(raw, obs), lane_mask(lane_raw, sides=None if sides is None else torch.from_numpy(sides))
             probs = lane_log_probs(net.target.lane_logits(net.target.shared(x), lane_x), mask, net.lane_log_weights).exp()
             if rows is not None and net.style is not None and (weights > 0).any():
                 c = net.style_table(rows)
@@ -209,10 +209,8 @@ class StyleBCModel:
         argmax: a lane change is a rare event of a few per cent per step at most, so the argmax
         would nearly always keep the lane, while the draw reproduces the learned rate per step
         (call it once per :attr:`dt` of simulated time); ``since_change`` and ``rule_inputs`` as there."""
-        probs = self.lane_change_probs(features, lane_features, driver_index, since_change=since_change, rule_inputs=rule_inputs)
-        u = rng.random(len(probs))
-        choice = (u[:, None] >= np.cumsum(probs, axis=1)).sum(axis=1).clip(max=len(LANE_CLASSES) - 1)
-        return np.asarray(LANE_CLASSES, dtype=np.int64)[choice]
+        return draw_lane_changes(self.lane_change_probs(features, lane_features, driver_index, since_change=since_change,
+                                                        rule_inputs=rule_inputs), rng)
 
     def _open_sides(self, lane_raw: np.ndarray, obs: np.ndarray, since_change: np.ndarray | None,
                     rule_inputs: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray | None:
@@ -269,7 +267,7 @@ class StyleBCModel:
         lane = None
         if self.has_lane_head:  # the joint likelihood, as in training (the table must carry the lane-change columns)
             raw = lane_features_from_table(table)[known]
-            lane = LaneRows.of(self.net, raw, lane_labels_from_table(table)[known], self._open_sides(raw, obs_raw, since_lane_change(table)[known]))
+            lane = LaneRows.of(self.net, raw, obs_raw, lane_labels_from_table(table)[known], self._open_sides(raw, obs_raw, since_lane_change(table)[known]))
         errors = style_errors(self.net.style, self.net.style_table.weight, obs, act, torch.as_tensor(codes[known]), len(keys), metric=metric, lane=lane)
         # Back to physical units: log-density gains log(act_std), squared error scales by act_std².
         errors = errors + torch.log(self.net.act_std) if metric == "nll" else errors * self.net.act_std**2

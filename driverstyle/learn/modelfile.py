@@ -95,6 +95,8 @@ def _model_from_payload(payload: dict) -> StyleBCModel:
     # A head written before the safety rule entered training was trained without it: keep it so
     # (its adapters still drop the refused draws). A missing lane_rest reads None: no rest.
     config_values.setdefault("lane_safety", False)
+    # A head written before its MOBIL inputs read the neighbour features alone.
+    config_values.setdefault("lane_incentive", False)
     # Hyper-parameters added since the file was written take their defaults; a different
     # architecture shows up below, as weights that do not fit.
     config = TrainConfig.from_dict({f.name: config_values[f.name] for f in fields(TrainConfig) if f.name in config_values})

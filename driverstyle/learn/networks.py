@@ -18,7 +18,7 @@ import torch
 from torch import nn
 
 from driverstyle.learn.config import IDM_PRIOR_INIT, TrainConfig
-from driverstyle.learn.observation import LANE_CLASSES, LANE_INPUT_COLUMNS
+from driverstyle.learn.observation import LANE_CLASSES, LANE_INCENTIVE_NAMES, LANE_INPUT_COLUMNS, lane_head_inputs
 from driverstyle.types import GAP_RANGE, DriverstyleError
 
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
@@ -231,7 +231,8 @@ class StyleBCNet(nn.Module):
 
     def __init__(self, *, n_features: int, n_styles: int, config: TrainConfig, with_style: bool, lane_head: bool = False):
         super().__init__()
-        lane_inputs = len(LANE_INPUT_COLUMNS) if lane_head else 0
+        lane_inputs = (len(LANE_INPUT_COLUMNS) + (len(LANE_INCENTIVE_NAMES) if config.lane_incentive else 0)) if lane_head else 0
+        self.lane_incentive = config.lane_incentive
         self.target = TargetPolicy(n_features=n_features, config=config, lane_inputs=lane_inputs)
         self.style: StylePolicy | None = None
         self.style_table: nn.Embedding | None = None
@@ -265,20 +266,26 @@ class StyleBCNet(nn.Module):
         """The lane-change head's buffers (empty without the head), for the model file."""
         return {name: getattr(self, name) for name in ("lane_mean", "lane_std", "lane_log_weights")} if self.has_lane_head else {}
 
-    def set_lane_normalisation(self, lane_raw: np.ndarray, labels: np.ndarray, class_power: float) -> None:
-        """Mean and standard deviation of the training rows' lane features, and the class weights
-        w_k ∝ f_k^−``class_power`` (f_k the share of rows of class k, at least one row), scaled
-        so that the mean weight over the rows is 1."""
-        std = lane_raw.std(axis=0)
-        self.lane_mean.copy_(torch.as_tensor(lane_raw.mean(axis=0)))
+    def set_lane_normalisation(self, lane_raw: np.ndarray, obs_raw: np.ndarray, labels: np.ndarray, class_power: float) -> None:
+        """Mean and standard deviation of the training rows' head inputs (:meth:`lane_x`), and the
+        class weights w_k ∝ f_k^−``class_power`` (f_k the share of rows of class k, at least one
+        row), scaled so that the mean weight over the rows is 1."""
+        inputs = lane_head_inputs(lane_raw, obs_raw, incentive=self.lane_incentive)
+        std = inputs.std(axis=0)
+        self.lane_mean.copy_(torch.as_tensor(inputs.mean(axis=0)))
         self.lane_std.copy_(torch.as_tensor(np.where(std > 1e-6, std, 1.0)))
         share = np.maximum(np.bincount(labels, minlength=len(LANE_CLASSES)), 1) / max(len(labels), 1)
         weights = share ** -class_power
         weights /= float((share * weights).sum())
         self.lane_log_weights.copy_(torch.as_tensor(np.log(weights)))
 
-    def normalise_lane(self, lane_raw: torch.Tensor) -> torch.Tensor:
-        return (lane_raw - self.lane_mean) / self.lane_std
+    def lane_x(self, lane_raw: np.ndarray, obs_raw: np.ndarray, device=None) -> torch.Tensor:
+        """The head's normalised inputs from raw neighbour inputs ``lane_raw``
+        (:func:`~driverstyle.learn.observation.lane_features_from_arrays`) and raw observations
+        ``obs_raw`` (numpy): :func:`~driverstyle.learn.observation.lane_head_inputs` by the
+        config's ``lane_incentive``."""
+        inputs = torch.as_tensor(lane_head_inputs(lane_raw, obs_raw, incentive=self.lane_incentive), device=device)
+        return (inputs - self.lane_mean) / self.lane_std
 
     def normalisation(self) -> dict[str, torch.Tensor]:
         return {name: getattr(self, name) for name in ("obs_mean", "obs_std", "act_mean", "act_std")}
@@ -353,14 +360,16 @@ class LaneRows:
         return LaneRows(x=self.x[idx], labels=self.labels[idx], mask=self.mask[idx], log_weights=self.log_weights)
 
     @classmethod
-    def of(cls, net: "StyleBCNet", lane_raw: np.ndarray, labels: np.ndarray, sides: np.ndarray | None, device=None) -> "LaneRows":
-        """The rows of raw head inputs ``lane_raw`` and recorded ``labels`` under the head's rules
+    def of(cls, net: "StyleBCNet", lane_raw: np.ndarray, obs_raw: np.ndarray, labels: np.ndarray, sides: np.ndarray | None,
+           device=None) -> "LaneRows":
+        """The rows of raw neighbour inputs ``lane_raw`` and observations ``obs_raw`` (numpy; the
+        head's inputs: :meth:`StyleBCNet.lane_x`) and recorded ``labels`` under the head's rules
         ``sides`` (:func:`~driverstyle.learn.observation.open_lane_sides`): a recorded change they
         close reads as keep (:func:`labels_under_rule`), and the closed sides are masked."""
         raw = torch.as_tensor(lane_raw, device=device)
         labels = torch.as_tensor(labels_under_rule(labels, sides), device=device)
         mask = lane_mask(raw, labels, None if sides is None else torch.as_tensor(sides, device=device))
-        return cls(x=net.normalise_lane(raw), labels=labels, mask=mask, log_weights=net.lane_log_weights)
+        return cls(x=net.lane_x(lane_raw, obs_raw, device), labels=labels, mask=mask, log_weights=net.lane_log_weights)
 
 
 def style_errors(style: StylePolicy, vectors: torch.Tensor, obs: torch.Tensor, act: torch.Tensor, codes: torch.Tensor, n_episodes: int, *, metric: str = "nll",

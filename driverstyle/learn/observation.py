@@ -69,6 +69,14 @@ LANE_INPUT_COLUMNS: tuple[str, ...] = (
 )
 
 
+def draw_lane_changes(probs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """One decision per row of ``probs`` (n × 3 over :data:`LANE_CLASSES`): −1 right, 0 keep,
+    +1 left (int64), by one uniform draw of ``rng`` per row."""
+    u = rng.random(len(probs))
+    choice = (u[:, None] >= np.cumsum(probs, axis=1)).sum(axis=1).clip(max=len(LANE_CLASSES) - 1)
+    return np.asarray(LANE_CLASSES, dtype=np.int64)[choice]
+
+
 def lane_features_from_arrays(neighbours: np.ndarray) -> np.ndarray:
     """The lane-change head's inputs, float32 ``(n, 10)``, from ``neighbours`` ``(n, 10)``: the
     table's values in :data:`LANE_INPUT_COLUMNS` order (gap m, relative speed m/s, NaN where the
@@ -111,6 +119,58 @@ def safe_lane_sides(lane_raw: np.ndarray, speed: np.ndarray) -> np.ndarray:
             columns[neighbour_speed_column(side, role)] = np.where(np.isnan(gap), np.nan, columns[neighbour_speed_column(side, role)])
     safe = safe_sides(columns, speed)
     return np.column_stack([safe[side] for side in LANE_SIDES])
+
+
+#: The head's MOBIL inputs (``TrainConfig.lane_incentive``), after its neighbour features: per
+#: side, m/s², the change's gain in the vehicle's own acceleration and in its new follower's
+#: (MOBIL's incentive terms, Kesting, Treiber & Helbing 2007), by the interaction term of the
+#: rule's IDM (:data:`driverstyle.lane_safety.REFERENCE_IDM`; the free-road term is the same
+#: before and after a change and cancels). The old follower's term is left out: the table has
+#: no column for the follower in the vehicle's own lane.
+LANE_INCENTIVE_NAMES: tuple[str, ...] = tuple(f"{side}_{who}_gain" for side in LANE_SIDES for who in ("own", "follower"))
+#: m/s²: one interaction term counts at most this (a hard stop), so that a neighbour alongside
+#: or at a near-zero gap gives a large but bounded input.
+INCENTIVE_BOUND = 9.0
+#: m: the changing vehicle's length, which the new follower's present gap to the new leader
+#: spans besides the two gaps (unknown to the head: SUMO's default passenger car).
+CHANGER_LENGTH = 5.0
+
+
+def lane_incentive_features(lane_x: np.ndarray, obs: np.ndarray) -> np.ndarray:
+    """float32 ``(n, 4)`` in :data:`LANE_INCENTIVE_NAMES` order, from the head's neighbour inputs
+    ``lane_x`` (:func:`lane_features_from_arrays`) and the car-following observations ``obs``
+    (:func:`features_from_arrays`; its first row's speed, gap, relative speed, has_leader). 0 on a
+    side whose lane does not exist."""
+    from driverstyle.lane_safety import interaction_braking
+
+    lane, obs = np.asarray(lane_x, dtype=np.float64), np.asarray(obs, dtype=np.float64)
+    column = dict(zip(LANE_INPUT_COLUMNS, lane.T))
+    speed = obs[:, 0]
+
+    def braking(v, gap, leader_speed):  # the head's 200-m gap is no neighbour (NaN: no term)
+        return np.minimum(interaction_braking(v, np.where(gap >= GAP_RANGE, np.nan, gap), leader_speed), INCENTIVE_BOUND)
+
+    own_now = braking(speed, np.where(obs[:, 3] > 0.5, obs[:, 1], GAP_RANGE), speed + obs[:, 2])
+    out = []
+    for side in LANE_SIDES:
+        lead_gap, lag_gap = column[neighbour_gap_column(side, "leader")], column[neighbour_gap_column(side, "follower")]
+        lead_speed = speed + column[neighbour_speed_column(side, "leader")]
+        lag_speed = speed + column[neighbour_speed_column(side, "follower")]
+        own_gain = own_now - braking(speed, lead_gap, lead_speed)
+        # The new follower now follows the new leader across the changer's length and both gaps.
+        behind_leader = np.where((lead_gap >= GAP_RANGE) | (lag_gap >= GAP_RANGE), GAP_RANGE, lag_gap + CHANGER_LENGTH + lead_gap)
+        follower_gain = np.where(lag_gap >= GAP_RANGE, 0.0,
+                                 braking(lag_speed, behind_leader, lead_speed) - braking(lag_speed, lag_gap, speed))
+        exists = column[lane_exists_column(side)] > 0.5
+        out += [np.where(exists, own_gain, 0.0), np.where(exists, follower_gain, 0.0)]
+    return np.column_stack(out).astype(np.float32)
+
+
+def lane_head_inputs(lane_x: np.ndarray, obs: np.ndarray, *, incentive: bool) -> np.ndarray:
+    """The head's whole input besides the shared features, float32: the neighbour inputs
+    ``lane_x`` and, with ``incentive``, :func:`lane_incentive_features` after them."""
+    lane_x = np.asarray(lane_x, dtype=np.float32)
+    return np.concatenate([lane_x, lane_incentive_features(lane_x, obs)], axis=1) if incentive else lane_x
 
 
 def lane_features_from_table(table: pd.DataFrame) -> np.ndarray:

@@ -119,10 +119,10 @@ class StyleBCTrainer:
         if data.lane_obs is not None:
             sides = open_lane_sides(data.lane_obs, data.obs[:, 0], data.lane_since, safety=config.lane_safety, rest=config.lane_rest)
             lane_labels = labels_under_rule(data.lane_labels, sides)
-            net.set_lane_normalisation(data.lane_obs, lane_labels, config.lane_class_power)
+            net.set_lane_normalisation(data.lane_obs, data.obs, lane_labels, config.lane_class_power)
         net.to(device)
         if data.lane_obs is not None:
-            lane = LaneRows.of(net, data.lane_obs, data.lane_labels, sides, device)
+            lane = LaneRows.of(net, data.lane_obs, data.obs, data.lane_labels, sides, device)
         codes = torch.as_tensor(data.episode_codes, device=device)
         return cls(
             net=net,
