@@ -32,7 +32,7 @@ lane changes the head's: per style the executed changes per km (``run.json``'s
     python benchmarks/lane_changes.py [--drivers-per-style 4] [--episodes 4] [--duration 60]
                                       [--seed 0] [--style-file F.toml] [--table OUT.parquet]
                                       [--rollouts 10] [--rollout-seed N] [--demos IN.parquet] [--prior none|idm]
-                                      [--lane-incentive on|off]
+                                      [--train-set FIELD=JSON ...]
                                       [--simulate-vehicles 300] [--simulate-duration 240]
 """
 
@@ -64,8 +64,9 @@ def main() -> int:
                     help="seed of the first rollout (default --seed + 1000); another value (e.g. 500) gives validation rollouts to choose settings on")
     ap.add_argument("--demos", default=None, help="read the demonstrations from this table instead of recording them")
     ap.add_argument("--prior", choices=("none", "idm"), default=None, help="the learned policies' prior (default: train's for the table)")
-    ap.add_argument("--lane-incentive", choices=("on", "off"), default=None,
-                    help="the head's MOBIL inputs (TrainConfig.lane_incentive; default: train's), to compare on validation rollouts")
+    ap.add_argument("--train-set", action="append", default=[], metavar="FIELD=JSON",
+                    help="a TrainConfig field for both learned models, e.g. lane_class_power=0.5 or lane_incentive=true "
+                         "(repeatable; default: train's), to compare settings on validation rollouts")
     ap.add_argument("--simulate-vehicles", type=int, default=300, help="cars on simulate's mixed-style highway (0: skip it)")
     ap.add_argument("--simulate-duration", type=float, default=240.0, help="s of simulate's mixed-style highway")
     args = ap.parse_args()
@@ -122,8 +123,7 @@ def _learned(table, demonstrated: dict, args, figures: dict) -> list[str]:
     for algo in ("stylebc", "bc"):
         start = time.perf_counter()
         given = {} if args.prior is None else {"prior": args.prior}
-        if args.lane_incentive is not None:
-            given["lane_incentive"] = args.lane_incentive == "on"
+        given.update(_train_settings(args.train_set))
         model = learn(table, algo=algo, config=default_config(table, algo=algo, **given), progress=False)
         trained = time.perf_counter() - start
         result = drive(model, all_drivers=True, scenario="lane_changing", episodes=args.rollouts, duration=args.duration,
@@ -190,6 +190,20 @@ def _learned(table, demonstrated: dict, args, figures: dict) -> list[str]:
             if not by[faster]["per_km"] > by[slower]["per_km"]:
                 failures.append(f"stylebc: lane-change rate {faster} {by[faster]['per_km']:.2f}/km is not above {slower} {by[slower]['per_km']:.2f}/km")
     return failures
+
+
+def _train_settings(items: list[str]) -> dict:
+    """``--train-set FIELD=JSON`` items as TrainConfig overrides; a bad one stops the run in one line."""
+    out = {}
+    for item in items:
+        field, sep, value = item.partition("=")
+        try:
+            out[field.strip()] = json.loads(value)
+        except json.JSONDecodeError:
+            sep = ""
+        if not sep:
+            raise SystemExit(f"lane_changes.py: --train-set {item!r}: expected FIELD=JSON, e.g. lane_class_power=0.5")
+    return out
 
 
 def _car_following_errors(experts, learned) -> list[dict]:

@@ -49,8 +49,9 @@ class PolicyController:
         self._changed_at: np.ndarray | None = None
         # The expected number of learned lane-change requests so far, summed over the vehicles
         # and steps (each step's left and right probabilities where the safety rule passes the
-        # side): the count's compensator, whose mean is the count's and whose spread over episodes
-        # is far smaller than that of a count of a few rare changes.
+        # side and the simulator takes a request, FollowerState.lane_change_ready): the count's
+        # compensator, whose mean is the count's and whose spread over episodes is far smaller
+        # than that of a count of a few rare changes.
         self.expected_lane_changes = 0.0
         self.driver_index = np.asarray(driver_index, dtype=np.int64)
         self.sample = sample
@@ -101,7 +102,10 @@ class PolicyController:
             probs = self.model.lane_change_probs(self._features, lanes, self.driver_index if self.model.uses_styles else None,
                                                  since_change=state.t - self._changed_at)
         safe = safe_sides(state.neighbours, state.speed)  # the experts' safety criterion
-        self.expected_lane_changes += float((probs[:, 1] * safe["left"] + probs[:, 2] * safe["right"]).sum())
+        expected = probs[:, 1] * safe["left"] + probs[:, 2] * safe["right"]
+        if state.lane_change_ready is not None:  # a draw the simulator would not take counts nothing
+            expected = expected * state.lane_change_ready
+        self.expected_lane_changes += float(expected.sum())
         return safe_lane_requests(draw_lane_changes(probs, self.lane_rng), state.neighbours, state.speed)
 
 

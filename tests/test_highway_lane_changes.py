@@ -55,9 +55,21 @@ def test_the_safety_rule_is_sumos_check():
 
 @pytest.mark.parametrize("sim_class", [HighwaySim, NativeHighwaySim])
 def test_a_request_into_a_free_lane_is_steered_there_by_the_meta_action(lane_changing, sim_class):
+    ready = []
+
+    class Watching(_Requests):
+        def lane_changes(self, state):
+            ready.append(bool(state.lane_change_ready[0]))
+            return super().lane_changes(state)
+
     with sim_class(lane_changing) as sim:
-        rows = run_episode(sim, _spec(lane_changing), controller=_Requests(lambda t: 1 if t < 0.5 else 0))
+        rows = run_episode(sim, _spec(lane_changing), controller=Watching(lambda t: 1 if t < 0.5 else 0))
+        # Requested on every step before 0.5 s, taken once: the others came while the change was under way.
         assert (sim.lane_change_requests, sim.learned_lane_changes, sim.refused_lane_changes) == (1, 1, 0)
+    # The state says so (FollowerState.lane_change_ready): not ready from the step after the
+    # request until the lane number changes, ready again from then on.
+    flip = int(np.flatnonzero(rows["lane_change"].to_numpy() == 1)[0])
+    assert ready[0] and not any(ready[1:flip + 1]) and all(ready[flip + 1:])
     # One change, to the left (lane 2), recorded on the step the lane number changes; the
     # steering controller takes several steps to get there (highway-env's lateral dynamics).
     assert rows["lane_change"].tolist().count(1) == 1 and not (rows["lane_change"] == -1).any()

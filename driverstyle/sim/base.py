@@ -103,6 +103,10 @@ class FollowerState:
     #: The lane-exists and neighbour columns (:data:`~driverstyle.types.LANE_CHANGE_COLUMNS`
     #: but ``lane_change``), one array each, where the adapter records them (lane_changing).
     neighbours: dict[str, np.ndarray] | None = None
+    #: bool per vehicle: whether a lane-change request now would be taken (highway-env: not while
+    #: a change is under way, its target lane not yet its lane); None: always (SUMO's changes
+    #: take one step).
+    lane_change_ready: np.ndarray | None = None
 
 
 #: A controller maps the tracked vehicles' state to their accelerations (m/s²).

@@ -559,7 +559,15 @@ class HighwaySim(Simulator):
             leader_speed=np.where(near, road.speed[np.maximum(lead, 0)], np.nan),
             collided=np.array([v.crashed for v in self._vehicles], dtype=bool),
             neighbours=self._neighbours(road.vehicles, slots),
+            lane_change_ready=self._lane_change_ready(),
         )
+
+    def _lane_change_ready(self) -> np.ndarray | None:
+        """Per tracked vehicle, whether :meth:`request_lane_changes` would take a request now
+        (None where the scenario's ego keeps its lane: its vehicles do not steer between lanes)."""
+        if not self.scenario.ego_lane_changes:
+            return None
+        return np.array([v.lane_index == v.target_lane_index for v in self._vehicles], dtype=bool)
 
     def _neighbours(self, vehicles, rows: np.ndarray) -> dict[str, np.ndarray] | None:
         """The lane-change columns of the tracked vehicles ``rows`` (indices into ``vehicles``,
@@ -591,9 +599,9 @@ class HighwaySim(Simulator):
             raise SimulationError("request_lane_changes() is for controlled episodes (reset(..., controlled=True))")
         if len(directions) != len(self._tracked):
             raise SimulationError(f"request_lane_changes() needs one direction per tracked vehicle ({len(self._tracked)})")
-        t = self._t()
+        t, ready = self._t(), self._lane_change_ready()
         for i, (vehicle, d) in enumerate(zip(self._vehicles, np.asarray(directions, dtype=np.int64))):
-            if not d or vehicle.lane_index != vehicle.target_lane_index:
+            if not d or (ready is not None and not ready[i]):
                 continue
             if not 0 <= self.scenario.lanes - 1 - vehicle.lane_index[2] + int(np.sign(d)) < self.scenario.lanes:
                 continue
@@ -748,6 +756,7 @@ class NativeHighwaySim(HighwaySim):
             leader_speed=lead_speed,
             collided=np.array([v.crashed for v in self._vehicles], dtype=bool),
             neighbours=self._neighbours(road.vehicles, np.array([road.vehicles.index(v) for v in self._vehicles])),
+            lane_change_ready=self._lane_change_ready(),
         )
 
     def _t(self) -> float:
