@@ -19,8 +19,11 @@ per km on traffic seeds 0 / 500 / 1000), and the demonstrations hold few episode
 checks Style BC's lane changes per km within ±20 % of those experts', its median accepted lead
 and lag gaps within ±15 %, the order kept and 0 collisions, with its rate against the
 demonstrations' beside; BC, which has no style vector, is shown beside it. Each prints too its
-error in the paper's three car-following metrics (avg speed, mean gap, total distance) against
-the experts per style.
+expected learned requests per km (the rollouts' draw probabilities summed: a second estimate of
+its rate, ``DriveResult.expected_lane_changes``) and its error in the paper's three
+car-following metrics (avg speed, mean gap, total distance) against the experts per style.
+``--train-set FIELD=JSON`` trains both with a TrainConfig field changed, to compare settings on
+validation rollouts (``--rollout-seed``).
 
 Then (``--simulate-vehicles N``, default 300; 0 skips it) Style BC's drivers of all three styles
 mixed drive ``simulate`` on a 10 km 3-lane highway at the scenario's 30 m/s limit (N cars,
@@ -194,6 +197,11 @@ def _learned(table, demonstrated: dict, args, figures: dict) -> list[str]:
 
 def _train_settings(items: list[str]) -> dict:
     """``--train-set FIELD=JSON`` items as TrainConfig overrides; a bad one stops the run in one line."""
+    from dataclasses import fields
+
+    from driverstyle.learn.config import TrainConfig
+
+    known = {f.name for f in fields(TrainConfig)}
     out = {}
     for item in items:
         field, sep, value = item.partition("=")
@@ -201,8 +209,9 @@ def _train_settings(items: list[str]) -> dict:
             out[field.strip()] = json.loads(value)
         except json.JSONDecodeError:
             sep = ""
-        if not sep:
-            raise SystemExit(f"lane_changes.py: --train-set {item!r}: expected FIELD=JSON, e.g. lane_class_power=0.5")
+        if not sep or field.strip() not in known:
+            raise SystemExit(f"lane_changes.py: --train-set {item!r}: expected FIELD=JSON with a TrainConfig field "
+                             f"({', '.join(sorted(known))}), e.g. lane_class_power=0.5")
     return out
 
 

@@ -14,11 +14,12 @@ kinematics and neighbour search) and the matched control.
 
 Prints per driver the lane changes per km (and how many changes that counts) in each simulator,
 and the expected learned requests per km (the controller's draws' probabilities summed over the
-episodes: the count's mean, measured without the spread of counting a few rare events; 8 episodes
-give a conservative driver 2–7 changes, where one more or less moves its rate by 15–50 %), and
-checks on that rate: every driver's highway-env (native) rate within ±25 % of its SUMO rate,
-the styles' order of lane-change rate (aggressive > conservative > keep_speed) in both, 0
-collisions; the same checks on the counted changes are printed beside. Writes ``--out``/
+steps where the simulator takes a request: a second estimate of the same rate, unbiased but with
+no less spread over episodes than the count, since the path after a change moves it too), and
+checks on the counted changes: every driver's highway-env (native) rate within ±25 % of its SUMO
+rate (a driver with no change in SUMO must make none in highway-env either), the styles' order of
+lane-change rate (aggressive > conservative > keep_speed) in both, 0 collisions; the same checks
+on the expected requests are printed beside. Writes ``--out``/
 ``crosscheck.json`` after every driver (a run cut short keeps what it measured). Exits 1 when a
 check fails.
 
@@ -102,7 +103,8 @@ def report(results: list[dict]) -> int:
     for f in failures:
         print(f"FAIL: {f}")
     print("control (matched mode):", "; ".join(checks(results, mode="highway_env")) or "every check passed")
-    print("on the changes counted instead (a few per conservative driver):", "; ".join(checks(results, rate="per_km")) or "every check passed")
+    print("on the expected requests instead (a second estimate of the same rates, no less spread):",
+          "; ".join(checks(results, rate="expected_per_km")) or "every check passed")
     if not failures:
         print("OK: every check passed")
     return 1 if failures else 0
@@ -136,21 +138,21 @@ def _rate(f: dict) -> str:
     return "—" if f["per_km"] is None else f"{f['per_km']:.2f} ({f['lane_changes']} in {f['km']:.1f} km)"
 
 
-def checks(results: list[dict], *, mode: str = "native", rate: str = "expected_per_km") -> list[str]:
+def checks(results: list[dict], *, mode: str = "native", rate: str = "per_km") -> list[str]:
     """The module docstring's checks of highway-env's ``mode`` ("native" or "highway_env", the
     matched control) against SUMO, on each driver's ``rate``: "expected_per_km" (the expected
     learned requests per km) or "per_km" (the changes counted)."""
     from driverstyle.crosscheck import lane_change_order
 
-    failures = []
+    failures, label = [], {"per_km": "counted", "expected_per_km": "expected"}[rate]
     for r in results:
         s, h = r["lane_changes"]["sumo"], r["lane_changes"][mode]
         counts = f"({h['lane_changes']} and {s['lane_changes']} changes)"
         if not s[rate]:
             if h[rate]:
-                failures.append(f"{r['driver_id']}: {h[rate]:.3f} lane changes/km in highway-env, none in SUMO {counts}")
+                failures.append(f"{r['driver_id']}: {h[rate]:.3f} lane changes/km ({label}) in highway-env, none in SUMO {counts}")
         elif not abs(h[rate] / s[rate] - 1) <= TOLERANCE:
-            failures.append(f"{r['driver_id']} ({r['style']}): {h[rate]:.2f} lane changes/km ({rate}) in highway-env, "
+            failures.append(f"{r['driver_id']} ({r['style']}): {h[rate]:.2f} lane changes/km ({label}) in highway-env, "
                             f"not within {TOLERANCE:.0%} of its {s[rate]:.2f} in SUMO {counts}")
     for name in ("sumo", mode):
         means = {}

@@ -1,7 +1,10 @@
 """Validation of the lane-change head's class weighting (``TrainConfig.lane_class_power``).
 
 Splits a ``lane_changing`` table by episode (each driver's last episode validates, the others
-train), trains Style BC (and BC) per setting, and prints on the validation episodes, open loop:
+train), trains Style BC (and BC) per setting, and prints on the validation episodes, open loop;
+with ``--experts-seed N`` it trains on the whole table and validates instead on the experts
+themselves driven in fresh traffic (``drive_experts`` with each driver's true IDM and MOBIL
+parameters, ``--experts-rollouts`` × 60 s per driver from seed N), traffic the table never saw:
 
 - ``nll``: the head's calibrated categorical NLL of the recorded keep/left/right per row (nats,
   ×1000), Style BC with each row's own driver;
@@ -11,11 +14,12 @@ train), trains Style BC (and BC) per setting, and prints on the validation episo
   mean on the other rows (how well the head tells the moments apart; 1 is blind);
 - ``after the rule``: the expected rate once MOBIL's safety criterion has dropped the changes it
   refuses (``lane_safety.safe_sides``, as every adapter does in closed loop): what a driver can
-  keep of its learned rate. With ``TrainConfig.lane_safety`` the head never offers them.
+  keep of its learned rate, against the experts' changes that the rule passes. With
+  ``TrainConfig.lane_safety`` the head never offers the others.
 
     python benchmarks/lane_head_validation.py TABLE.parquet [--powers 0 0.5 1] [--prior none|idm]
                                               [--epochs N] [--seed 0] [--algo stylebc|bc]
-                                              [--lane-safety on off]
+                                              [--lane-safety on off] [--experts-seed N [--experts-rollouts 10]]
 """
 
 from __future__ import annotations
@@ -63,10 +67,11 @@ def head_figures(model, val: pd.DataFrame) -> dict:
     moved = labels != 0
     lift = float(change[moved].mean() / change[~moved].mean()) if moved.any() else float("nan")
     stats = {r["group"]: r for r in lane_change_stats(val, by="style")}
+    passed = labels_under_rule(lane_labels_from_table(val), safe) != 0  # the recorded changes the rule passes
     rates = {}
     for style, r in stats.items():
         rows = (val["style"].astype(str) == style).to_numpy()
-        rates[style] = (float(change[rows].sum()) / r["km"], r["per_km"], float(kept[rows].sum()) / r["km"])
+        rates[style] = (float(change[rows].sum()) / r["km"], r["per_km"], float(kept[rows].sum()) / r["km"], float(passed[rows].sum()) / r["km"])
     return {"nll": nll, "lift": lift, "rates": rates}
 
 
@@ -79,22 +84,38 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--algo", default="stylebc")
     ap.add_argument("--lane-safety", nargs="+", choices=["on", "off"], default=["on"], help="TrainConfig.lane_safety settings to compare")
+    ap.add_argument("--experts-seed", type=int, default=None,
+                    help="validate on the experts driven in fresh traffic from this seed, the model trained on the whole table")
+    ap.add_argument("--experts-rollouts", type=int, default=10, help="rollouts of 60 s per driver with --experts-seed")
     args = ap.parse_args()
     table = read_table(args.table)
-    fit, val = split_by_episode(table)
+    fit, val = (table, None) if args.experts_seed is not None else split_by_episode(table)
     given = {k: v for k, v in (("prior", args.prior), ("epochs", args.epochs), ("seed", args.seed)) if v is not None}
     base = default_config(fit, algo=args.algo, **given)
-    print(f"{args.table}: {len(fit)} training rows, {len(val)} validation rows; {args.algo}, prior {base.prior}, {base.epochs} epochs, seed {args.seed}")
+    print(f"{args.table}: {len(fit)} training rows, " + ("the experts in fresh traffic validating" if val is None else f"{len(val)} validation rows")
+          + f"; {args.algo}, prior {base.prior}, {base.epochs} epochs, seed {args.seed}")
     for safety in args.lane_safety:
         for power in args.powers:
             start = time.perf_counter()
             config = replace(base, lane_class_power=power, lane_changes=True, lane_safety=safety == "on")
             model = train(fit, algo=args.algo, config=config, progress=False)
+            if val is None:  # the experts in traffic the table never saw (the same for every setting)
+                val = _experts(model, table, seed=args.experts_seed, rollouts=args.experts_rollouts)
             f = head_figures(model, val)
-            rates = "  ".join(f"{s} {p:.2f}/{e:.2f} (after the rule {k:.2f})" for s, (p, e, k) in sorted(f["rates"].items()))
+            rates = "  ".join(f"{s} {p:.2f}/{e:.2f} (after the rule {k:.2f}/{ek:.2f})" for s, (p, e, k, ek) in sorted(f["rates"].items()))
             print(f"lane_safety {safety}, power {power:g}: nll {1000 * f['nll']:.2f} mnats/row, lift {f['lift']:.1f}, "
                   f"per km learned/expert: {rates} ({time.perf_counter() - start:.0f} s)", flush=True)
     return 0
+
+
+def _experts(model, table: pd.DataFrame, *, seed: int, rollouts: int) -> pd.DataFrame:
+    """The table's drivers as their true IDM and MOBIL experts, ``rollouts`` × 60 s each in fresh
+    lane_changing traffic from ``seed``."""
+    from driverstyle.drive import drive_experts
+    from driverstyle.lanes import lane_change_params
+
+    return drive_experts(model, list(model.driver_ids), scenario="lane_changing", episodes=rollouts, duration=60.0, seed=seed,
+                         lane_change=lane_change_params(table)).table
 
 
 if __name__ == "__main__":

@@ -193,8 +193,8 @@ def _lane_figures(rows: pd.DataFrame, requests: dict) -> dict:
     ``lead_gap``/``lag_gap`` (median accepted, m; None where no change had one) and
     ``right_lane_share``; with the controller's ``requests`` (``expected_lane_changes``, and
     highway-env's :data:`LANE_REQUEST_COUNTS`) and ``expected_per_km``: the expected learned
-    requests per km, the rate the driver's draws realise (the count's mean, with a far smaller
-    spread over a few episodes than a count of a few changes)."""
+    requests per km, a second estimate of the rate the driver's draws realise (the count's
+    mean; its spread over episodes is no smaller, since the path after a change moves it too)."""
     (stats,) = lane_change_stats(rows, by="driver_id")
     keys = ("per_km", "lane_changes", "left", "right", "km", "lead_gap", "lag_gap", "right_lane_share")
     out = {k: (None if isinstance(stats[k], float) and not np.isfinite(stats[k]) else stats[k]) for k in keys}

@@ -50,8 +50,8 @@ class PolicyController:
         # The expected number of learned lane-change requests so far, summed over the vehicles
         # and steps (each step's left and right probabilities where the safety rule passes the
         # side and the simulator takes a request, FollowerState.lane_change_ready): the count's
-        # compensator, whose mean is the count's and whose spread over episodes is far smaller
-        # than that of a count of a few rare changes.
+        # compensator, whose mean is the count's (a second estimate of the rate, not a more
+        # precise one: the path after a change moves it as much as the count).
         self.expected_lane_changes = 0.0
         self.driver_index = np.asarray(driver_index, dtype=np.int64)
         self.sample = sample
