@@ -73,6 +73,7 @@ def main() -> int:
     ap.add_argument("--simulate-vehicles", type=int, default=300, help="cars on simulate's mixed-style highway (0: skip it)")
     ap.add_argument("--simulate-duration", type=float, default=240.0, help="s of simulate's mixed-style highway")
     args = ap.parse_args()
+    args.train_set = _train_settings(args.train_set)  # a bad one stops here, before any run
 
     start = time.perf_counter()
     if args.demos:
@@ -126,7 +127,7 @@ def _learned(table, demonstrated: dict, args, figures: dict) -> list[str]:
     for algo in ("stylebc", "bc"):
         start = time.perf_counter()
         given = {} if args.prior is None else {"prior": args.prior}
-        given.update(_train_settings(args.train_set))
+        given.update(args.train_set)
         model = learn(table, algo=algo, config=default_config(table, algo=algo, **given), progress=False)
         trained = time.perf_counter() - start
         result = drive(model, all_drivers=True, scenario="lane_changing", episodes=args.rollouts, duration=args.duration,
@@ -200,6 +201,7 @@ def _train_settings(items: list[str]) -> dict:
     from dataclasses import fields
 
     from driverstyle.learn.config import TrainConfig
+    from driverstyle.types import DriverstyleError
 
     known = {f.name for f in fields(TrainConfig)}
     out = {}
@@ -212,6 +214,10 @@ def _train_settings(items: list[str]) -> dict:
         if not sep or field.strip() not in known:
             raise SystemExit(f"lane_changes.py: --train-set {item!r}: expected FIELD=JSON with a TrainConfig field "
                              f"({', '.join(sorted(known))}), e.g. lane_class_power=0.5")
+    try:  # a value TrainConfig refuses, before any run
+        TrainConfig(**out)
+    except DriverstyleError as exc:
+        raise SystemExit(f"lane_changes.py: --train-set: {exc}") from None
     return out
 
 
