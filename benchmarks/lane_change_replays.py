@@ -24,7 +24,7 @@ import numpy as np
 
 def replays(model, driver: str, simulator, *, episodes: int, replays: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """(changes counted, expected requests) per episode and replay, in ``simulator`` (a class)."""
-    from driverstyle.drive import PolicyController, checked_scenario, rollout_episodes
+    from driverstyle.drive import checked_scenario, episode_controller, rollout_episodes
     from driverstyle.sim.base import run_episode
 
     sc, duration = checked_scenario(model, "lane_changing", 60.0, episodes, 1)
@@ -34,9 +34,7 @@ def replays(model, driver: str, simulator, *, episodes: int, replays: int, seed:
     with simulator(sc) as sim:
         for replay in range(replays):
             for _, _, ep_seed, _, spec in specs:
-                # drive.episode_controller's streams, the lane draws' one with the replay added.
-                controller = PolicyController(model, index, rng=np.random.default_rng([ep_seed, 1]),
-                                              lane_rng=np.random.default_rng([ep_seed, 2, replay]))
+                controller = episode_controller(model, index, ep_seed, replay=replay)
                 rows = run_episode(sim, spec, controller=controller)
                 counted.append(int((rows["lane_change"].fillna(0) != 0).sum()))
                 expected.append(controller.expected_lane_changes)

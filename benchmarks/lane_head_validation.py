@@ -61,13 +61,14 @@ def head_figures(model, val: pd.DataFrame) -> dict:
     kept = probs[:, 1] * safe[:, 0] + probs[:, 2] * safe[:, 1]  # left, right: what the rule lets through
     # A recorded change the model's rules refuse scores as keep, as in training (labels_under_rule).
     sides = open_lane_sides(lanes, features[:, 0], since, safety=model.config.lane_safety, rest=model.config.lane_rest)
-    labels = labels_under_rule(lane_labels_from_table(val), sides)
+    recorded = lane_labels_from_table(val)
+    labels = labels_under_rule(recorded, sides)
     nll = float(-np.log(np.maximum(probs[np.arange(len(val)), labels], 1e-12)).mean())
     change = 1.0 - probs[:, 0]
     moved = labels != 0
     lift = float(change[moved].mean() / change[~moved].mean()) if moved.any() else float("nan")
     stats = {r["group"]: r for r in lane_change_stats(val, by="style")}
-    passed = labels_under_rule(lane_labels_from_table(val), safe) != 0  # the recorded changes the rule passes
+    passed = labels_under_rule(recorded, safe) != 0  # the recorded changes the rule passes
     rates = {}
     for style, r in stats.items():
         rows = (val["style"].astype(str) == style).to_numpy()

@@ -101,20 +101,25 @@ class PolicyController:
         with one_thread():
             probs = self.model.lane_change_probs(self._features, lanes, self.driver_index if self.model.uses_styles else None,
                                                  since_change=state.t - self._changed_at)
-        safe = safe_sides(state.neighbours, state.speed)  # the experts' safety criterion
-        expected = probs[:, 1] * safe["left"] + probs[:, 2] * safe["right"]
+        expected = probs[:, 1] + probs[:, 2]
+        if not self.model.config.lane_safety:  # a head trained without the rule: its refused draws count nothing
+            safe = safe_sides(state.neighbours, state.speed)
+            expected = probs[:, 1] * safe["left"] + probs[:, 2] * safe["right"]
         if state.lane_change_ready is not None:  # a draw the simulator would not take counts nothing
             expected = expected * state.lane_change_ready
         self.expected_lane_changes += float(expected.sum())
         return safe_lane_requests(draw_lane_changes(probs, self.lane_rng), state.neighbours, state.speed)
 
 
-def episode_controller(model, driver_index: np.ndarray, ep_seed: int, *, sample: bool = False) -> PolicyController:
+def episode_controller(model, driver_index: np.ndarray, ep_seed: int, *, sample: bool = False,
+                       replay: int | None = None) -> PolicyController:
     """The controller of one rollout with episode seed ``ep_seed``: its action draws (with
     ``sample``) and its lane-change draws each from a stream of that seed, so the same episode
-    draws the same in every simulator (``drive``, ``crosscheck``)."""
+    draws the same in every simulator (``drive``, ``crosscheck``). ``replay``: other lane-change
+    draws for the same episode, one stream per number (None: the episode's own)."""
+    lane_seed = [ep_seed, 2] if replay is None else [ep_seed, 2, replay]
     return PolicyController(model, driver_index, sample=sample, rng=np.random.default_rng([ep_seed, 1]),
-                            lane_rng=np.random.default_rng([ep_seed, 2]))
+                            lane_rng=np.random.default_rng(lane_seed))
 
 
 def choose_drivers(model, *, driver: str | None = None, style: str | None = None, all_drivers: bool = False) -> list[str]:
