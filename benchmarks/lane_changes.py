@@ -73,7 +73,7 @@ def main() -> int:
     ap.add_argument("--simulate-vehicles", type=int, default=300, help="cars on simulate's mixed-style highway (0: skip it)")
     ap.add_argument("--simulate-duration", type=float, default=240.0, help="s of simulate's mixed-style highway")
     args = ap.parse_args()
-    args.train_set = _train_settings(args.train_set)  # a bad one stops here, before any run
+    args.train_set = train_settings(args.train_set)  # a bad one stops here, before any run
 
     start = time.perf_counter()
     if args.demos:
@@ -196,7 +196,7 @@ def _learned(table, demonstrated: dict, args, figures: dict) -> list[str]:
     return failures
 
 
-def _train_settings(items: list[str]) -> dict:
+def train_settings(items: list[str]) -> dict:
     """``--train-set FIELD=JSON`` items as TrainConfig overrides; a bad one stops the run in one line."""
     from dataclasses import fields
 
@@ -212,12 +212,12 @@ def _train_settings(items: list[str]) -> dict:
         except json.JSONDecodeError:
             sep = ""
         if not sep or field.strip() not in known:
-            raise SystemExit(f"lane_changes.py: --train-set {item!r}: expected FIELD=JSON with a TrainConfig field "
+            raise SystemExit(f"{sys.argv[0]}: --train-set {item!r}: expected FIELD=JSON with a TrainConfig field "
                              f"({', '.join(sorted(known))}), e.g. lane_class_power=0.5")
     try:  # a value TrainConfig refuses, before any run
         TrainConfig(**out)
     except DriverstyleError as exc:
-        raise SystemExit(f"lane_changes.py: --train-set: {exc}") from None
+        raise SystemExit(f"{sys.argv[0]}: --train-set: {exc}") from None
     return out
 
 

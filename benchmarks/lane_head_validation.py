@@ -20,6 +20,7 @@ parameters, ``--experts-rollouts`` × 60 s per driver from seed N), traffic the 
     python benchmarks/lane_head_validation.py TABLE.parquet [--powers 0 0.5 1] [--prior none|idm]
                                               [--epochs N] [--seed 0] [--algo stylebc|bc]
                                               [--lane-safety on off] [--experts-seed N [--experts-rollouts 10]]
+                                              [--train-set FIELD=JSON ...]
 """
 
 from __future__ import annotations
@@ -41,6 +42,7 @@ from driverstyle.learn.observation import (
 from driverstyle.learn.recipe import default_config
 from driverstyle.learn.train import train
 from driverstyle.table import read_table
+from lane_changes import train_settings  # benchmarks/, the script's own folder
 
 
 def split_by_episode(table: pd.DataFrame) -> tuple[pd.DataFrame, pd.DataFrame]:
@@ -88,11 +90,13 @@ def main() -> int:
     ap.add_argument("--experts-seed", type=int, default=None,
                     help="validate on the experts driven in fresh traffic from this seed, the model trained on the whole table")
     ap.add_argument("--experts-rollouts", type=int, default=10, help="rollouts of 60 s per driver with --experts-seed")
+    ap.add_argument("--train-set", action="append", default=[], metavar="FIELD=JSON", help="a TrainConfig field changed (repeatable)")
     args = ap.parse_args()
+    settings = train_settings(args.train_set)  # a bad one stops here, before any run
     table = read_table(args.table)
     fit, val = (table, None) if args.experts_seed is not None else split_by_episode(table)
     given = {k: v for k, v in (("prior", args.prior), ("epochs", args.epochs), ("seed", args.seed)) if v is not None}
-    base = default_config(fit, algo=args.algo, **given)
+    base = default_config(fit, algo=args.algo, **given, **settings)
     print(f"{args.table}: {len(fit)} training rows, " + ("the experts in fresh traffic validating" if val is None else f"{len(val)} validation rows")
           + f"; {args.algo}, prior {base.prior}, {base.epochs} epochs, seed {args.seed}")
     for safety in args.lane_safety:

@@ -505,6 +505,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print a JSON list, one object per group")
     p.set_defaults(func=_cmd_stats)
 
+    from driverstyle.learn.config import LANE_STYLE_DIM
     from driverstyle.learn.model import ALGOS, PRIORS, TrainConfig
 
     defaults = TrainConfig()
@@ -531,7 +532,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="stylebc, bc: learn lane-change decisions too (a keep/left/right head beside accel; the table needs "
                         "the lane-change columns); default: on exactly when the table has lane changes")
     p.add_argument("--style-dim", type=_in(COUNT), default=None,
-                   help=f"d, length of a style vector (default: {defaults.style_dim}; 5 with the idm prior)")
+                   help=f"d, length of a style vector (default: {defaults.style_dim}; with the idm prior 5, its IDM log-ratios, "
+                        f"and {LANE_STYLE_DIM} more for the lane-change head when it has one)")
     p.add_argument("--shared-sizes", type=_in(COUNT), nargs="+", default=list(defaults.shared_sizes), metavar="W",
                    help="widths of the shared layers θ")
     p.add_argument("--policy-sizes", type=_in(COUNT), nargs="+", default=list(defaults.policy_sizes), metavar="W",

@@ -4,17 +4,20 @@ file, and refused on a table without the neighbour columns."""
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
 
+from driverstyle.learn.config import IDM_PRIOR_INIT, LANE_STYLE_DIM
 from driverstyle.learn.model import TrainConfig, load, save
 from driverstyle.learn.observation import (
     LANE_CLASSES, LANE_INCENTIVE_NAMES, LANE_INPUT_COLUMNS, features_from_arrays, features_from_table, has_lane_changes,
     lane_features_from_arrays, lane_features_from_table,
 )
+from driverstyle.learn.recipe import default_config
 from driverstyle.learn.train import train
 from driverstyle.types import DriverstyleError, TableError
 
@@ -106,8 +109,6 @@ def test_the_head_rests_after_a_lane_change(recording, stylebc):
     """TrainConfig.lane_rest: after a change a driver starts no other for lane_rest s. The time
     since the last change is read from the table in training (its shortest interval is the
     default) and counted per vehicle by the controllers; within it the head offers no change."""
-    from dataclasses import replace
-
     from driverstyle.drive import drive
     from driverstyle.learn.observation import DEFAULT_LANE_REST, shortest_lane_change_interval, since_lane_change
 
@@ -263,7 +264,8 @@ def test_old_model_files_load_without_a_head():
 
 @pytest.mark.parametrize("algo, prior", [("bc", "none"), ("stylebc", "idm")])
 def test_bc_and_the_physics_informed_policy_learn_the_head_too(recording, algo, prior):
-    config = TrainConfig(**SMALL, prior=prior, style_dim=5 if prior == "idm" else 8)
+    config = default_config(recording, algo=algo, prior=prior, **SMALL)
+    assert config.style_dim == (len(IDM_PRIOR_INIT) + LANE_STYLE_DIM if algo == "stylebc" else TrainConfig().style_dim)
     model = train(recording, algo=algo, config=config, progress=False)
     features, lanes = _inputs(recording)
     index = model.lookup(recording["driver_id"]) if model.uses_styles else None
@@ -279,6 +281,36 @@ def test_bc_and_the_physics_informed_policy_learn_the_head_too(recording, algo, 
         tuned = finetune_replay(model, recording, config=FinetuneConfig(steps=2, seed=0), progress=False)
         assert tuned.has_lane_head
         np.testing.assert_allclose(tuned.lane_change_probs(features, lanes), model.lane_change_probs(features, lanes), atol=1e-6)
+
+
+def test_a_physics_informed_style_vectors_lane_entries_move_the_lane_change_head_alone(recording, tmp_path):
+    """With the idm prior and the head, c is the IDM's 5 log-ratios then LANE_STYLE_DIM entries
+    for the head: changing those entries changes a driver's lane-change probabilities and
+    leaves its accelerations exactly as they were, and the head's loss trains them alone.
+    Without a head such entries are refused."""
+    import copy
+
+    import torch
+
+    model = train(recording, config=default_config(recording, **{**SMALL, "epochs": 3}), progress=False)
+    assert model.style_vectors.shape[1] == len(IDM_PRIOR_INIT) + LANE_STYLE_DIM
+    features, lanes = _inputs(recording)
+    index = model.lookup(recording["driver_id"])
+    moved = copy.deepcopy(model)
+    with torch.no_grad():
+        moved.net.style_table.weight[:, len(IDM_PRIOR_INIT):] += 1.0
+    np.testing.assert_array_equal(moved.act(features, index), model.act(features, index))
+    assert np.abs(moved.lane_change_probs(features, lanes, index) - model.lane_change_probs(features, lanes, index)).max() > 1e-4
+    # The head reads the IDM entries but its loss does not move them: they stay the car-following's.
+    net = model.net
+    c = net.style_table.weight[:1].detach().clone().requires_grad_(True)
+    x = net.normalise_obs(torch.as_tensor(features[:64]))
+    net.style.lane_logits(net.style.shared(x), net.lane_x(lanes[:64], features[:64]), c).sum().backward()
+    assert torch.all(c.grad[:, :len(IDM_PRIOR_INIT)] == 0) and c.grad[:, len(IDM_PRIOR_INIT):].abs().sum() > 0
+    save(model, tmp_path / "m.pt")
+    np.testing.assert_array_equal(load(tmp_path / "m.pt").style_vectors, model.style_vectors)
+    with pytest.raises(DriverstyleError, match="read by the lane-change head alone"):
+        train(recording.assign(lane_change=0), config=TrainConfig(**{**SMALL, "epochs": 1}, prior="idm"), progress=False)
 
 
 def test_a_table_without_lane_changes_gets_no_head(recording):
@@ -389,10 +421,28 @@ def test_simulate_applies_the_heads_lane_changes_with_no_collision(stylebc, tmp_
 
 
 @pytest.mark.parametrize("field, value", [("lane_rest", -1.0), ("lane_rest", True), ("lane_rest", 61.0), ("lane_safety", "yes"), ("lane_incentive", 1),
-                                         ("lane_class_power", 3.0)])
+                                         ("lane_class_power", 3.0), ("lane_weight_decay", -0.1), ("lane_weight_decay", True),
+                                         ("lane_weight_decay", float("nan"))])
 def test_bad_lane_head_settings_are_refused_by_name(field, value):
     with pytest.raises(DriverstyleError, match=f"{field}={value!r}"):
         TrainConfig(**{field: value})
+
+
+def test_weight_decay_shrinks_the_lane_change_heads_alone(recording):
+    """lane_weight_decay decays ω_lane of both policies (smaller weights than without it, from the
+    same seed) and leaves every other parameter undecayed: with a decay and no lane-change head
+    (the head turned off), training is the same to the last bit."""
+    import torch
+
+    def weights(model, part):
+        return torch.cat([p.detach().flatten() for policy in (model.net.target, model.net.style) for p in getattr(policy, part).parameters()])
+
+    config = TrainConfig(**{**SMALL, "epochs": 4})
+    plain = train(recording, config=replace(config, lane_weight_decay=0.0), progress=False)
+    decayed = train(recording, config=replace(config, lane_weight_decay=5.0), progress=False)
+    assert weights(decayed, "lane").norm() < 0.8 * weights(plain, "lane").norm()
+    off = [train(recording, config=replace(config, lane_changes=False, lane_weight_decay=w), progress=False) for w in (0.0, 5.0)]
+    assert torch.equal(weights(off[0], "policy"), weights(off[1], "policy"))
 
 
 def test_experts_on_the_clones_episodes_are_the_demonstrations_own_drivers(recording, stylebc):

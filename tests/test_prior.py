@@ -79,8 +79,8 @@ def test_numpy_policy_and_model_file_agree_with_the_prior(model, table, tmp_path
 
 
 def test_prior_settings_are_checked():
-    with pytest.raises(DriverstyleError, match="style_dim=8 with prior 'idm'"):
-        TrainConfig(prior="idm")
+    with pytest.raises(DriverstyleError, match="style_dim=4 with prior 'idm'"):
+        TrainConfig(prior="idm", style_dim=4)
     with pytest.raises(DriverstyleError, match="prior='gipps'"):
         TrainConfig(prior="gipps")
     with pytest.raises(DriverstyleError, match="residual_bound"):

@@ -18,6 +18,22 @@ PRIORS: tuple[str, ...] = ("none", "idm")
 #: there): desired speed v0 33.3 m/s, time headway T 1.5 s, jam gap s0 2 m, maximum accel a
 #: 1 m/s², comfortable decel b 1.5 m/s² (acceleration exponent δ = 4, fixed).
 IDM_PRIOR_INIT: tuple[float, ...] = (33.3, 1.5, 2.0, 1.0, 1.5)
+#: Entries of a physics-informed style vector after the IDM's log-ratios when the policy has the
+#: lane-change head (``recipe.default_config``): read by that head alone, one per lane-change
+#: parameter a MOBIL style sets (politeness, threshold, keep-right bias). The head reads the IDM
+#: entries too but does not train them (they stay the car-following's). Without its own entries
+#: the head reads a driver's style only through its IDM parameters, and drivers that follow
+#: alike but change lanes differently (conservative and keep_speed) look alike to it. Checked on
+#: validation rollouts (benchmarks/lane_changes.py --demos lc.parquet --rollout-seed 500 / 700
+#: --rollouts 4 --simulate-vehicles 0, lane_changing seed 0), changes per km, aggressive /
+#: conservative / keep_speed, against the experts' 1.17 / 0.46 / 0 and 1.06 / 0.62 / 0:
+#:   with them   1.18 / 0.34 / 0 and 1.56 / 0.46 / 0, expected 1.42 / 0.14 / 0.02 and 1.42 / 0.30 / 0.02;
+#:   5 entries   1.29 / 0.30 / 0 and 1.67 / 0.50 / 0, expected 1.53 / 0.13 / 0.08 and 1.58 / 0.30 / 0.07;
+#: aggressive median lag gap 61 and 49 m with them, 77 and 49 m without (the experts' 35 and 27 m);
+#: the car-following metrics as without (aggressive mean gap -3.1 / -7.1 % against -2.6 / -7.2 %).
+#: With the head training the IDM entries as well the rates were alike (1.09 / 0.34 / 0, 1.60 /
+#: 0.51 / 0) but the aggressive mean gap moved (-16.5 % at seed 500).
+LANE_STYLE_DIM: int = 3
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -108,6 +124,18 @@ class TrainConfig:
     # +33 % off, +34 % on). The clones' rate moves between the two traffic seeds by more than
     # the options differ.
     lane_incentive: bool = False
+    # Decoupled weight decay (AdamW's) of the lane-change head ω_lane alone, per unit learning
+    # rate and step; 0: none. Off by default. The head memorises its few weighted positives (in
+    # its training table half its expected aggressive changes sit on 25 of 9,600 rows), and on
+    # the experts' own rollouts in fresh traffic (benchmarks/lane_head_validation.py
+    # lc.parquet --powers 1 --experts-seed 500 / 700 --seed 0 / 1 / 2 --train-set
+    # lane_weight_decay=X, lane_changing seed 0) 0.3 gave a better NLL on both traffic seeds
+    # (5.72 / 6.52 mnats per row against 6.61 / 7.69 without, mean of three training seeds) and
+    # steadier rates (0.1: 6.21 / -, 1: 5.78 / -). In closed loop, what issue 20 checks
+    # (benchmarks/lane_changes.py --rollout-seed 500 / 700 --rollouts 4), the rates hardly
+    # moved: changes per km, aggressive / conservative, against the experts' 1.17 / 0.46 and
+    # 1.06 / 0.62: 0.3 gave 1.09 / 0.30 and 1.85 / 0.43, none 1.29 / 0.30 and 1.67 / 0.50.
+    lane_weight_decay: float = 0.0
     log_std_min: float = -5.0  # clamp of the policy's log standard deviation, normalised accel units
     log_std_max: float = 2.0
     seed: int = 0  # seeds initialisation, shuffling and the warm-up's probes
@@ -127,8 +155,9 @@ class TrainConfig:
             bad.append(f"safe_decel={self.safe_decel!r} safe_reaction={self.safe_reaction!r} max_decel={self.max_decel!r} (all must be positive)")
         if self.prior not in PRIORS:
             bad.append(f"prior={self.prior!r} (choose {' or '.join(PRIORS)})")
-        elif self.prior == "idm" and self.style_dim != len(IDM_PRIOR_INIT):
-            bad.append(f"style_dim={self.style_dim!r} with prior 'idm' (its style vector is the {len(IDM_PRIOR_INIT)} IDM parameters' log-ratios: use style_dim={len(IDM_PRIOR_INIT)}, or prior 'none' for the paper's network)")
+        elif self.prior == "idm" and _is_int(self.style_dim) and self.style_dim < len(IDM_PRIOR_INIT):
+            bad.append(f"style_dim={self.style_dim!r} with prior 'idm' (its style vector begins with the {len(IDM_PRIOR_INIT)} IDM parameters' log-ratios: "
+                       f"use style_dim={len(IDM_PRIOR_INIT)}, more for entries only the lane-change head reads, or prior 'none' for the paper's network)")
         if not (self.residual_bound > 0 and self.prior_bound > 0):
             bad.append(f"residual_bound={self.residual_bound!r} prior_bound={self.prior_bound!r} (both must be positive)")
         if self.lane_changes not in (None, True, False):
@@ -140,6 +169,8 @@ class TrainConfig:
             bad.append(f"lane_rest={self.lane_rest!r} (None, or seconds in [0, 60])")
         if not isinstance(self.lane_incentive, bool):
             bad.append(f"lane_incentive={self.lane_incentive!r} (choose True or False)")
+        if isinstance(self.lane_weight_decay, bool) or not isinstance(self.lane_weight_decay, (int, float)) or not 0.0 <= self.lane_weight_decay <= 10.0:
+            bad.append(f"lane_weight_decay={self.lane_weight_decay!r} (must be in [0, 10])")
         if not isinstance(self.lane_safety, bool):
             bad.append(f"lane_safety={self.lane_safety!r} (choose True or False)")
         if not self.log_std_min < self.log_std_max:

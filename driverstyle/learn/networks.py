@@ -87,6 +87,7 @@ class IDMPrior(nn.Module):
         """Log IDM parameters, (5,) for the population or (n, 5) for style vectors ``c``."""
         if c is None or not self.per_driver:
             return self.log_params
+        c = c[..., :len(IDM_PRIOR_INIT)]  # entries past the IDM's are the lane-change head's alone
         return self.log_params + self.bound * torch.tanh(c / self.bound)
 
     def forward(self, x: torch.Tensor, c: torch.Tensor | None) -> torch.Tensor:
@@ -133,6 +134,11 @@ class _GaussianPolicy(nn.Module):
         them into calibrated log-probabilities."""
         if self.lane is None:
             raise DriverstyleError("this policy has no lane-change head; train on a table with lane changes")
+        if c is not None and self.prior is not None:
+            # The head reads the driver's IDM entries but does not move them: they stay the
+            # car-following's (what identify compares and calibrate exports); its own follow them.
+            n = len(IDM_PRIOR_INIT)
+            c = torch.cat([c[..., :n].detach(), c[..., n:]], dim=-1)
         inputs = [features, lane_x] + ([] if c is None else [c.expand(len(features), -1)])
         return self.lane(torch.cat(inputs, dim=-1))
 

@@ -70,7 +70,9 @@ from dataclasses import replace
 import pandas as pd
 
 from driverstyle.learn.finetune import FinetuneConfig, finetune_replay
+from driverstyle.learn.config import LANE_STYLE_DIM
 from driverstyle.learn.model import IDM_PRIOR_INIT, TABLE_ALGOS, StyleBCModel, TrainConfig
+from driverstyle.learn.observation import has_lane_changes
 from driverstyle.learn.train import train
 from driverstyle.segments import replay_segments
 
@@ -101,7 +103,9 @@ def default_config(table: pd.DataFrame, *, algo: str = "stylebc", n_styles: int 
     """The training configuration ``train`` uses for ``table``: the physics-informed policy for
     stylebc and bc with one vector per driver, the module's real-driver settings when the table is
     real, TrainConfig's defaults otherwise; ``given`` fields (e.g. ``epochs``, ``prior``) win.
-    A given ``prior="idm"`` brings ``style_dim`` 5 with it unless that is given too."""
+    The ``prior="idm"`` brings ``style_dim`` 5 with it (the IDM's log-ratios), and
+    :data:`~driverstyle.learn.config.LANE_STYLE_DIM` more for a policy with the lane-change head,
+    unless ``style_dim`` is given too."""
     values: dict = {}
     if algo in TABLE_ALGOS and n_styles is None:
         values.update(prior="idm")  # simulated drivers too: see the module's docstring
@@ -111,7 +115,8 @@ def default_config(table: pd.DataFrame, *, algo: str = "stylebc", n_styles: int 
             values.update(epochs=REAL_EPOCHS)
     values.update(given)
     if values.get("prior") == "idm" and "style_dim" not in given:
-        values["style_dim"] = len(IDM_PRIOR_INIT)
+        lane_head = has_lane_changes(table) if values.get("lane_changes") is None else values["lane_changes"]
+        values["style_dim"] = len(IDM_PRIOR_INIT) + (LANE_STYLE_DIM if lane_head and algo == "stylebc" else 0)
     return TrainConfig(**values)
 
 

@@ -31,7 +31,7 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from driverstyle.desired_speed import table_reference_speed
-from driverstyle.learn.model import ALGOS, TABLE_ALGOS, StyleBCModel, StyleBCNet, TrainConfig, beta_nll, style_errors
+from driverstyle.learn.model import ALGOS, IDM_PRIOR_INIT, TABLE_ALGOS, StyleBCModel, StyleBCNet, TrainConfig, beta_nll, style_errors
 from driverstyle.learn.networks import LaneRows, labels_under_rule, lane_loss
 from driverstyle.learn.observation import (
     episode_codes, features_from_table, has_lane_changes, lane_features_from_table, lane_labels_from_table,
@@ -101,9 +101,9 @@ class StyleBCTrainer:
         self.config = config
         self.generator = generator  # shuffles the rows each epoch
         # fused: one kernel per optimiser step instead of a Python loop over parameters.
-        self.target_opt = torch.optim.Adam(net.target.parameters(), lr=config.lr, fused=True)
+        self.target_opt = self._adam(net.target, list(net.target.parameters()))
         if net.style is not None:
-            self.style_opt = torch.optim.Adam(net.style.omega(), lr=config.lr, fused=True)
+            self.style_opt = self._adam(net.style, net.style.omega())
             self.set_style_table(net.style_table.weight.detach())
 
     @classmethod
@@ -135,6 +135,14 @@ class StyleBCTrainer:
             lane=lane,
         )
 
+    def _adam(self, policy, params: list[nn.Parameter]) -> torch.optim.AdamW:
+        """Adam over ``params``, the lane-change head's among them (``policy.lane``) with the
+        config's decoupled weight decay (none on the others: AdamW is then Adam exactly)."""
+        lane = {id(p) for p in ([] if policy.lane is None else policy.lane.parameters())}
+        groups = [{"params": [p for p in params if id(p) not in lane]},
+                  {"params": [p for p in params if id(p) in lane], "weight_decay": self.config.lane_weight_decay}]
+        return torch.optim.AdamW([g for g in groups if g["params"]], lr=self.config.lr, weight_decay=0.0, fused=True)
+
     def set_style_table(self, vectors: torch.Tensor) -> None:
         """Set C and restart its optimiser (after warm-up: the N chosen vectors)."""
         self.net.style_table = nn.Embedding.from_pretrained(vectors.clone(), freeze=False)
@@ -154,7 +162,7 @@ class StyleBCTrainer:
             for layer in head:
                 if isinstance(layer, nn.Linear):
                     layer.reset_parameters()
-        self.style_opt = torch.optim.Adam(self.net.style.omega(), lr=self.config.lr, fused=True)
+        self.style_opt = self._adam(self.net.style, self.net.style.omega())
         self.set_style_table(torch.randn(n_rows, self.config.style_dim, device=self.obs.device) * self.config.style_init_std)
 
     def step(self, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -316,6 +324,9 @@ def train(table: pd.DataFrame, *, algo: str = "stylebc", n_styles: int | None = 
         raise DriverstyleError(f"n_styles needs warmup_epochs ({config.warmup_epochs}) below epochs ({config.epochs})")
     # The lane-change head: on for a table with lane changes unless config says otherwise.
     lane_head = has_lane_changes(table) if config.lane_changes is None else config.lane_changes
+    if algo == "stylebc" and config.prior == "idm" and config.style_dim > len(IDM_PRIOR_INIT) and not lane_head:
+        raise DriverstyleError(f"style_dim={config.style_dim} with prior 'idm': the entries after the IDM's {len(IDM_PRIOR_INIT)} are read by the "
+                               f"lane-change head alone, and this policy has none; use style_dim={len(IDM_PRIOR_INIT)}")
     data = TrainingData.from_table(table, history=config.history, lane_head=lane_head)
     if lane_head and config.lane_rest is None:  # the rest the demonstrations show, stored with the model
         # From the rows kept (those with an accel): a change row always has one in generated and
