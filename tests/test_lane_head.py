@@ -278,8 +278,12 @@ def test_bc_and_the_physics_informed_policy_learn_the_head_too(recording, algo, 
         # two lane-change heads differ in width, each keeps its own, and the head is not trained there.
         from driverstyle.learn.finetune import FinetuneConfig, finetune_replay
 
-        tuned = finetune_replay(model, recording, config=FinetuneConfig(steps=2, seed=0), progress=False)
+        tuned = finetune_replay(model, recording, config=FinetuneConfig(steps=2, seed=0, style_l2=1.0), progress=False)
         assert tuned.has_lane_head
+        # It tunes c's IDM entries and keeps the head's own (neither zeroed nor shrunk).
+        n = len(IDM_PRIOR_INIT)
+        np.testing.assert_array_equal(tuned.style_vectors[:, n:], model.style_vectors[:, n:])
+        assert not np.array_equal(tuned.style_vectors[:, :n], model.style_vectors[:, :n])
         np.testing.assert_allclose(tuned.lane_change_probs(features, lanes), model.lane_change_probs(features, lanes), atol=1e-6)
 
 

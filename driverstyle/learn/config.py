@@ -131,7 +131,7 @@ class TrainConfig:
     # lc.parquet --powers 1 --experts-seed 500 / 700 --seed 0 / 1 / 2 --train-set
     # lane_weight_decay=X, lane_changing seed 0) 0.3 gave a better NLL on both traffic seeds
     # (5.72 / 6.52 mnats per row against 6.61 / 7.69 without, mean of three training seeds) and
-    # steadier rates (0.1: 6.21 / -, 1: 5.78 / -). In closed loop, what issue 20 checks
+    # steadier rates (at seed 500, 0.1 gave 6.21 and 1 gave 5.78). In closed loop, what issue 20 checks
     # (benchmarks/lane_changes.py --rollout-seed 500 / 700 --rollouts 4), the rates hardly
     # moved: changes per km, aggressive / conservative, against the experts' 1.17 / 0.46 and
     # 1.06 / 0.62: 0.3 gave 1.09 / 0.30 and 1.85 / 0.43, none 1.29 / 0.30 and 1.67 / 0.50.

@@ -36,7 +36,7 @@ import numpy as np
 import pandas as pd
 import torch
 
-from driverstyle.learn.model import StyleBCModel, beta_nll, safe_accel
+from driverstyle.learn.model import IDM_PRIOR_INIT, StyleBCModel, beta_nll, safe_accel
 from driverstyle.learn.observation import features_from_table
 from driverstyle.segments import COLLISION_SPACING_ERROR, Segment, replay_segments
 from driverstyle.types import GAP_RANGE, DriverstyleError, UnknownDriverError
@@ -384,7 +384,7 @@ def finetune_replay(model: StyleBCModel, table: pd.DataFrame, *, config: Finetun
             mean, log_std = net.style(anchor.obs[idx], net.style_table(anchor.rows[idx]))
             loss = add(loss, config.nll_weight * beta_nll(mean, log_std, anchor.act[idx], beta).mean())
         if config.style_l2 > 0:
-            loss = add(loss, config.style_l2 * (net.style_table.weight**2).sum(dim=1).mean())
+            loss = add(loss, config.style_l2 * (net.style_table.weight[:, :tuned_entries]**2).sum(dim=1).mean())
         return loss
 
     def target_loss(generator: torch.Generator) -> torch.Tensor:
@@ -402,6 +402,9 @@ def finetune_replay(model: StyleBCModel, table: pd.DataFrame, *, config: Finetun
     # ω_style): the population policy is tuned first and the style policy starts from it, so that
     # each driver's policy is the population's moved by its own IDM parameters.
     from_target = styled and model.config.prior != "none" and config.style_from_target is not False
+    # The closed loop drives the accel head alone: with the idm prior it tunes c's IDM entries and
+    # leaves the lane-change head's own entries after them (LANE_STYLE_DIM) as training set them.
+    tuned_entries = len(IDM_PRIOR_INIT) if model.config.prior != "none" else model.config.style_dim
     if styled:
         groups = [{"params": net.style.omega() + (list(net.style.shared.parameters()) if config.train_shared else []), "lr": config.lr}]
         if config.tune_styles or (config.tune_styles is None and model.config.prior != "none"):
@@ -423,7 +426,7 @@ def finetune_replay(model: StyleBCModel, table: pd.DataFrame, *, config: Finetun
                     # The lane-change heads differ in width (the style one also takes c): each keeps its own.
                     state = {k: v for k, v in net.target.state_dict().items() if not k.startswith("lane.")}
                     net.style.load_state_dict({**net.style.state_dict(), **state})
-                    net.style_table.weight.zero_()  # every driver starts as the population
+                    net.style_table.weight[:, :tuned_entries].zero_()  # every driver starts as the population
             for p in net.parameters():
                 p.requires_grad_(False)
             for g in groups:

@@ -136,7 +136,8 @@ class _GaussianPolicy(nn.Module):
             raise DriverstyleError("this policy has no lane-change head; train on a table with lane changes")
         if c is not None and self.prior is not None:
             # The head reads the driver's IDM entries but does not move them: they stay the
-            # car-following's (what identify compares and calibrate exports); its own follow them.
+            # car-following's (what identify compares and calibrate exports). It trains only the
+            # entries after them (LANE_STYLE_DIM, its own).
             n = len(IDM_PRIOR_INIT)
             c = torch.cat([c[..., :n].detach(), c[..., n:]], dim=-1)
         inputs = [features, lane_x] + ([] if c is None else [c.expand(len(features), -1)])
