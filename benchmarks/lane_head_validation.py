@@ -96,7 +96,7 @@ def main() -> int:
     table = read_table(args.table)
     fit, val = (table, None) if args.experts_seed is not None else split_by_episode(table)
     given = {k: v for k, v in (("prior", args.prior), ("epochs", args.epochs), ("seed", args.seed)) if v is not None}
-    base = default_config(fit, algo=args.algo, **given, **settings)
+    base = default_config(fit, algo=args.algo, **{**given, **settings})  # --train-set wins over --seed/--epochs/--prior
     print(f"{args.table}: {len(fit)} training rows, " + ("the experts in fresh traffic validating" if val is None else f"{len(val)} validation rows")
           + f"; {args.algo}, prior {base.prior}, {base.epochs} epochs, seed {args.seed}")
     for safety in args.lane_safety:
