@@ -4,8 +4,13 @@ driver in highway-env").
 Learns Style BC with ``train``'s defaults from ``generate --scenario lane_changing`` (default: the
 built-in styles, 4 drivers × 4 episodes × 60 s per style, seed 0; or ``--demos TABLE``, or an
 already trained ``--model``), then runs ``crosscheck --scenario lane_changing`` driver by driver:
-``--episodes`` free episodes per driver and simulator (default 8 × 60 s, seeds from ``--seed``
-1000, other seeds than the demonstrations'), from the same seeded initial conditions and the
+free episodes per driver and simulator (60 s each, seeds from ``--seed`` 1000, other seeds than
+the demonstrations'): at least ``--episodes`` (8), and more, up to ``--max-episodes`` (48), for a
+driver whose SUMO count is expected to stay below ``--min-changes`` (20): a count of 2–5 changes
+cannot tell ±25 %, since one change more or less moves it by 20–50 %. The count is taken from a
+SUMO pilot of ``--episodes`` on seeds of its own (``--seed`` + 7919), not from the episodes
+compared, so that the choice does not bias the rates it checks; a driver with no change in the
+pilot gets ``--episodes``. The episodes start from the same seeded initial conditions and the
 same lane-change draws in SUMO and in highway-env (its LANE_LEFT / LANE_RIGHT meta-actions), each
 decision first judged by MOBIL's safety criterion in the controller
 (``driverstyle.lane_safety.safe_lane_requests``), then by each simulator's check of SUMO's learned
@@ -24,7 +29,8 @@ on the expected requests are printed beside. Writes ``--out``/
 check fails.
 
     python benchmarks/lane_changes_highway.py [--demos lc.parquet | --model lc_model.pt]
-                                              [--episodes 8] [--duration 60] [--seed 1000] [--out DIR]
+                                              [--episodes 8] [--min-changes 20] [--max-episodes 48]
+                                              [--duration 60] [--seed 1000] [--out DIR]
     python benchmarks/lane_changes_highway.py --from-json DIR/crosscheck.json   # the figures again, no run
 """
 
@@ -40,18 +46,24 @@ import numpy as np
 
 ORDER = ("aggressive", "conservative", "keep_speed")
 TOLERANCE = 0.25  # relative, highway-env's rate against SUMO's (issue 20)
+PILOT_SEED_OFFSET = 7919  # the pilot's seed is --seed + this: episodes of their own, never compared
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--demos", default=None, help="lane_changing demonstrations to learn from (default: record them)")
     ap.add_argument("--model", default=None, help="a model trained on such demonstrations (skips learning)")
-    ap.add_argument("--episodes", type=int, default=8, help="free episodes per driver and simulator")
+    ap.add_argument("--episodes", type=int, default=8, help="free episodes per driver and simulator, at least; also the pilot's")
+    ap.add_argument("--min-changes", type=int, default=20,
+                    help="more episodes for a driver whose SUMO pilot forecasts fewer changes than this (0: --episodes for all)")
+    ap.add_argument("--max-episodes", type=int, default=48, help="free episodes per driver and simulator, at most")
     ap.add_argument("--duration", type=float, default=60.0, help="s per free episode")
     ap.add_argument("--seed", type=int, default=1000, help="seed of the free episodes")
     ap.add_argument("--out", default="lane-changes-highway", help="folder for crosscheck.json and episodes.parquet")
     ap.add_argument("--from-json", default=None, help="print the figures and checks of this crosscheck.json (a run's, even cut short)")
     args = ap.parse_args()
+    if not 1 <= args.episodes <= args.max_episodes:
+        ap.error(f"need 1 ≤ --episodes ≤ --max-episodes, got {args.episodes} and {args.max_episodes}")
 
     from driverstyle.crosscheck import crosscheck, format_crosscheck, write_crosscheck
 
@@ -66,13 +78,16 @@ def main() -> int:
     results, frames, out = [], [], Path(args.out)
     start = time.perf_counter()
     for i, driver in enumerate(drivers, 1):
-        r, rows = crosscheck(model, driver=driver, scenario="lane_changing", episodes=args.episodes, duration=args.duration,
+        episodes, pilot = episodes_for(model, driver, args)
+        r, rows = crosscheck(model, driver=driver, scenario="lane_changing", episodes=episodes, duration=args.duration,
                              seed=args.seed, progress=False)
+        r[0]["episodes"], r[0]["pilot_lane_changes"] = episodes, pilot
         results += r
         frames.append(rows)
         write_crosscheck(results, _concat(frames), out)
         lc = r[0]["lane_changes"]
-        print(f"[{time.perf_counter() - start:.0f} s] {i}/{len(drivers)} {driver}: per km SUMO {_rate(lc['sumo'])}, "
+        print(f"[{time.perf_counter() - start:.0f} s] {i}/{len(drivers)} {driver} ({episodes} episodes, pilot {pilot} changes): "
+              f"per km SUMO {_rate(lc['sumo'])}, "
               f"highway-env native {_rate(lc['native'])}, matched {_rate(lc['highway_env'])}", flush=True)
     code = report(results)
     print(f"wrote {out / 'crosscheck.json'}")
@@ -85,6 +100,9 @@ def report(results: list[dict]) -> int:
 
     print()
     print(format_crosscheck(results))
+    if results and "episodes" in results[0]:
+        print("free episodes per driver and simulator (the SUMO pilot's changes): "
+              + ", ".join(f"{r['driver_id']} {r['episodes']} ({r['pilot_lane_changes']})" for r in results))
     print()
     print(f"per style (all its drivers' changes / km): {'style':<13} {'SUMO':>20} {'native':>20} {'Δ':>6} {'matched':>20} {'Δ':>6}")
     for style in ORDER:
@@ -108,6 +126,25 @@ def report(results: list[dict]) -> int:
     if not failures:
         print("OK: every check passed")
     return 1 if failures else 0
+
+
+def episodes_for(model, driver: str, args) -> tuple[int, int]:
+    """(free episodes to compare, the pilot's count): --episodes, or as many as bring the SUMO
+    count the pilot forecasts to --min-changes, at most --max-episodes."""
+    import math
+
+    from driverstyle.drive import drive
+    from driverstyle.lanes import lane_change_stats
+
+    if args.min_changes <= 0:
+        return args.episodes, -1
+    pilot = drive(model, driver=driver, scenario="lane_changing", episodes=args.episodes, duration=args.duration,
+                  seed=args.seed + PILOT_SEED_OFFSET, progress=False)
+    (stats,) = lane_change_stats(pilot.table, by="driver_id")
+    n = int(stats["lane_changes"])
+    if n == 0:
+        return args.episodes, 0
+    return min(args.max_episodes, max(args.episodes, math.ceil(args.episodes * args.min_changes / n))), n
 
 
 def _model(args):
