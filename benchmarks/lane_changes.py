@@ -189,11 +189,54 @@ def _learned(table, demonstrated: dict, args, figures: dict) -> list[str]:
             for key in ("lead_gap", "lag_gap"):
                 if expert[key] == expert[key] and not abs(mine[key] / expert[key] - 1) <= 0.15:
                     failures.append(f"stylebc {style}: median accepted {key.replace('_', ' ')} {mine[key]:.1f} m, not within 15 % of the experts' {expert[key]:.1f} m")
+        intervals = gap_ratio_intervals(matched.table, result.table)
+        figures["stylebc_gap_ratio_intervals"] = intervals
+        if not args.json:
+            print("  median accepted gaps, Style BC / experts, with 95 % intervals (paired bootstrap over the episodes): "
+                  + "; ".join(f"{style} {key.replace('_gap', '')} {r['ratio']:.2f} ({r['low']:.2f}–{r['high']:.2f})"
+                              for style, keys in intervals.items() for key, r in keys.items()))
         present = [s for s in ORDER if s in by]
         for faster, slower in zip(present, present[1:]):
             if not by[faster]["per_km"] > by[slower]["per_km"]:
                 failures.append(f"stylebc: lane-change rate {faster} {by[faster]['per_km']:.2f}/km is not above {slower} {by[slower]['per_km']:.2f}/km")
     return failures
+
+
+def gap_ratio_intervals(experts, learned, *, resamples: int = 2000, seed: int = 0) -> dict:
+    """Per style and gap (lead_gap, lag_gap): the ratio of the learned rollouts' median accepted gap
+    to the experts' on the same episodes, and its 95 % interval by a paired bootstrap over the
+    episodes (an episode's id is the same in both tables: the same driver, seed and traffic), so
+    that a reader can tell a miss of the ±15 % check from the spread of a median of few changes."""
+    import numpy as np
+
+    from driverstyle.lanes import lane_change_rows
+
+    def changes(table):
+        rows = lane_change_rows(table)
+        rows["style"] = table["style"].astype(str).to_numpy()
+        return rows[rows["decision"] != 0]
+
+    mine, theirs = changes(learned), changes(experts)
+    rng = np.random.default_rng(seed)
+    out = {}
+    for style in ORDER:
+        episodes = sorted(set(experts.loc[experts["style"].astype(str) == style, "episode_id"]))
+        if not episodes:
+            continue
+        for key in ("lead", "lag"):
+            per = [{e: g[key].dropna().to_numpy() for e, g in frame[frame["style"] == style].groupby("episode")} for frame in (mine, theirs)]
+
+            def ratio(sample):
+                a, b = (np.concatenate([d.get(e, np.empty(0)) for e in sample]) for d in per)
+                return np.median(a) / np.median(b) if len(a) and len(b) else np.nan
+
+            whole = ratio(episodes)
+            if not np.isfinite(whole):
+                continue
+            draws = np.array([ratio(rng.choice(episodes, size=len(episodes))) for _ in range(resamples)])
+            low, high = np.nanpercentile(draws, [2.5, 97.5])
+            out.setdefault(style, {})[f"{key}_gap"] = {"ratio": float(whole), "low": float(low), "high": float(high)}
+    return out
 
 
 def train_settings(items: list[str]) -> dict:
