@@ -128,10 +128,13 @@ def test_the_head_rests_after_a_lane_change(recording, stylebc):
     assert (free[:, 1:] > 0).any() and (resting[:, 1:] == 0).all() and np.allclose(resting[:, 0], 1.0)
 
     # In closed loop: drive counts each vehicle's time since its last change (the same seeds: the same draws).
-    aggressive = next(d for d in stylebc.driver_ids if d.startswith("aggressive"))
+    # The head without the mobil prior, which turns straight back without a rest (the prior's
+    # incentive to turn back is negative: it rarely does).
+    mlp = train(recording, config=TrainConfig(**SMALL, lane_prior="none"), progress=False)
+    aggressive = next(d for d in mlp.driver_ids if d.startswith("aggressive"))
     intervals = {}
     for rest in (0.0, 5.0):
-        model = replace(stylebc, config=replace(stylebc.config, lane_rest=rest))
+        model = replace(mlp, config=replace(mlp.config, lane_rest=rest))
         result = drive(model, driver=aggressive, scenario="lane_changing", episodes=3, duration=40.0, seed=1000, progress=False)
         table = result.table
         gaps = since_lane_change(table)[table["lane_change"].fillna(0).to_numpy() != 0]
@@ -191,7 +194,7 @@ def test_heads_written_before_the_mobil_inputs_load_with_the_neighbour_features_
     head with them reads 14, and keeps them through the model file."""
     import torch
 
-    plain = train(recording, config=TrainConfig(**{**SMALL, "epochs": 2}, lane_incentive=False), progress=False)
+    plain = train(recording, config=TrainConfig(**{**SMALL, "epochs": 2}, lane_incentive=False, lane_prior="none"), progress=False)
     path = tmp_path / "plain.pt"
     save(plain, path)
     payload = torch.load(path, weights_only=True)
@@ -201,7 +204,7 @@ def test_heads_written_before_the_mobil_inputs_load_with_the_neighbour_features_
     features, lanes = _inputs(recording)
     assert old.config.lane_incentive is False and old.net.lane_mean.shape == (len(LANE_INPUT_COLUMNS),)
     np.testing.assert_allclose(old.lane_change_probs(features, lanes), plain.lane_change_probs(features, lanes), atol=1e-6)
-    with_inputs = train(recording, config=TrainConfig(**{**SMALL, "epochs": 2}, lane_incentive=True), progress=False)
+    with_inputs = train(recording, config=TrainConfig(**{**SMALL, "epochs": 2}, lane_incentive=True, lane_prior="none"), progress=False)
     assert with_inputs.config.lane_incentive and with_inputs.net.lane_mean.shape == (len(LANE_INPUT_COLUMNS) + len(LANE_INCENTIVE_NAMES),)
     save(with_inputs, tmp_path / "inputs.pt")
     again = load(tmp_path / "inputs.pt")
@@ -426,7 +429,8 @@ def test_simulate_applies_the_heads_lane_changes_with_no_collision(stylebc, tmp_
 
 @pytest.mark.parametrize("field, value", [("lane_rest", -1.0), ("lane_rest", True), ("lane_rest", 61.0), ("lane_safety", "yes"), ("lane_incentive", 1),
                                          ("lane_class_power", 3.0), ("lane_weight_decay", -0.1), ("lane_weight_decay", True),
-                                         ("lane_weight_decay", float("nan"))])
+                                         ("lane_weight_decay", float("nan")), ("lane_prior", "idm"), ("lane_residual_bound", 0.0),
+                                         ("lane_residual_bound", float("nan"))])
 def test_bad_lane_head_settings_are_refused_by_name(field, value):
     with pytest.raises(DriverstyleError, match=f"{field}={value!r}"):
         TrainConfig(**{field: value})
@@ -525,3 +529,93 @@ def test_on_a_slow_road_simulate_asks_only_for_changes_the_real_check_passes(sty
     assert run["learned_lane_changes"] and np.count_nonzero(drawn) >= 5, np.count_nonzero(drawn)
     np.testing.assert_array_equal(kept, drawn)
     assert run["collisions"] == 0
+
+
+def _mobil_prior(styled=True):
+    """A MobilPrior whose inputs are the four incentive gains themselves (m/s²), no class weights."""
+    import torch
+
+    from driverstyle.learn.networks import MobilPrior
+
+    prior = MobilPrior(styled=styled, offset=len(IDM_PRIOR_INIT))
+    k = len(LANE_INCENTIVE_NAMES)
+    prior.use_normalisation(lambda: (torch.zeros(k), torch.ones(k), torch.zeros(len(LANE_CLASSES))))
+    return prior
+
+
+def test_the_mobil_prior_is_mobils_incentive_criterion_in_a_drivers_own_parameters():
+    """Each side's logit against keep is log_odds + log σ(κ·(g_own + p·g_follower − Δa_th ∓ Δa_bias)):
+    more own gain, more likely; a driver whose c raises its politeness weighs a new follower's
+    loss more and no gain without one; a higher threshold lowers both sides; a larger keep-right
+    bias favours the right and holds back the left."""
+    import torch
+
+    prior = _mobil_prior()
+    gains = torch.tensor([[0.5, 0.0, 0.5, 0.0], [1.5, 0.0, 0.5, 0.0], [0.5, -1.0, 0.5, 0.0]])
+    with torch.no_grad():
+        logits = prior(gains, None)
+        p, th, bias = (float(v) for v in prior.driver_params(None))
+        kappa, log_odds = float(prior.log_sharpness.exp()), float(prior.log_odds)
+        expected = log_odds + torch.nn.functional.logsigmoid(kappa * torch.tensor(0.5 + p * 0.0 - th - bias))
+        assert logits.shape == (3, 3) and torch.all(logits[:, 0] == 0)
+        assert torch.isclose(logits[0, 1], expected)
+        assert logits[1, 1] > logits[0, 1]  # more own gain to the left
+        assert logits[2, 1] < logits[0, 1]  # the new follower loses: the population's politeness weighs it
+        assert logits[0, 2] > logits[0, 1]  # the same gain each side: the keep-right bias favours the right
+
+        def moved(entry, by):
+            c = torch.zeros(1, len(IDM_PRIOR_INIT) + LANE_STYLE_DIM)
+            c[0, len(IDM_PRIOR_INIT) + entry] = by
+            return prior(gains, c)
+
+        polite = moved(0, 2.0)
+        assert polite[2, 1] < logits[2, 1] and torch.isclose(polite[0, 1], logits[0, 1])
+        strict = moved(1, 1.0)
+        assert torch.all(strict[:, 1:] < logits[:, 1:])
+        keep_right = moved(2, 1.0)
+        assert torch.all(keep_right[:, 2] > logits[:, 2]) and torch.all(keep_right[:, 1] < logits[:, 1])
+        # The IDM entries are not the prior's: moving them changes nothing.
+        c = torch.zeros(1, len(IDM_PRIOR_INIT) + LANE_STYLE_DIM)
+        c[0, :len(IDM_PRIOR_INIT)] = 1.0
+        assert torch.equal(prior(gains, c), logits)
+        assert torch.equal(_mobil_prior(styled=False)(gains, c), logits)  # a target policy's: the population
+
+
+def test_the_mobil_prior_learns_each_drivers_lane_change_parameters_and_keeps_them_in_the_model_file(recording, tmp_path):
+    """Trained with lane_prior "mobil": the head's logits are the prior's plus the MLP within
+    ±lane_residual_bound; the keep_speed driver, who never changes lanes, gets a higher threshold
+    than the aggressive one, whose changes the head expects more often; the model file gives back
+    the same probabilities, and a file written before the prior loads as the MLP alone."""
+    import torch
+
+    model = train(recording, config=default_config(recording, **SMALL, lane_prior="mobil"), progress=False)
+    net = model.net
+    assert net.style.lane_prior is not None and net.lane_incentive
+    features, lanes = _inputs(recording)
+    index = model.lookup(recording["driver_id"])
+    with torch.no_grad():
+        x = net.normalise_obs(torch.as_tensor(features))
+        lane_x = net.lane_x(lanes, features)
+        c = net.style_table(torch.as_tensor(index))
+        residual = net.style.lane_logits(net.style.shared(x), lane_x, c) - net.style.lane_prior(lane_x, c)
+        _, threshold, _ = net.style.lane_prior.driver_params(net.style_table.weight)
+    assert residual.abs().max() <= model.config.lane_residual_bound + 1e-5
+    aggressive, keep = (model.lookup([d])[0] for d in sorted(recording["driver_id"].unique()))
+    assert threshold[keep] > threshold[aggressive]
+    probs = model.lane_change_probs(features, lanes, index)
+    style = recording["style"].to_numpy()
+    assert (1 - probs[style == "aggressive", 0]).sum() > 3 * (1 - probs[style == "keep_speed", 0]).sum()
+    save(model, tmp_path / "mobil.pt")
+    again = load(tmp_path / "mobil.pt")
+    assert again.config.lane_prior == "mobil"
+    np.testing.assert_allclose(again.lane_change_probs(features, lanes, index), probs, atol=1e-6)
+    plain = train(recording, config=TrainConfig(**{**SMALL, "epochs": 2}, lane_prior="none"), progress=False)
+    save(plain, tmp_path / "plain.pt")
+    payload = torch.load(tmp_path / "plain.pt", weights_only=True)
+    del payload["config"]["lane_prior"]
+    torch.save(payload, tmp_path / "plain.pt")
+    old = load(tmp_path / "plain.pt")
+    assert old.config.lane_prior == "none" and old.net.target.lane_prior is None
+    np.testing.assert_allclose(old.lane_change_probs(features, lanes), plain.lane_change_probs(features, lanes), atol=1e-6)
+    with pytest.raises(DriverstyleError, match="style_dim must be 5 or at least 8"):
+        train(recording, config=TrainConfig(**{**SMALL, "epochs": 1}, prior="idm", style_dim=6, lane_prior="mobil"), progress=False)

@@ -34,6 +34,10 @@ IDM_PRIOR_INIT: tuple[float, ...] = (33.3, 1.5, 2.0, 1.0, 1.5)
 #: With the head training the IDM entries as well the rates were alike (1.09 / 0.34 / 0, 1.60 /
 #: 0.51 / 0) but the aggressive mean gap moved (-16.5 % at seed 500).
 LANE_STYLE_DIM: int = 3
+#: The lane-change head's priors: "none" (an MLP over its inputs) or "mobil" (MOBIL's incentive
+#: criterion in a driver's own politeness, threshold and keep-right bias, plus a bounded learned
+#: residual: ``networks.MobilPrior``).
+LANE_PRIORS: tuple[str, ...] = ("none", "mobil")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -116,7 +120,8 @@ class TrainConfig:
     # in the driver's own and its new follower's acceleration, by the safety rule's IDM, beside
     # the raw gaps and speeds, so that a driver's politeness and threshold (how much of the new
     # follower's loss it weighs, how much gain it asks) are one weighting away for c to set.
-    # Off by default: on validation rollouts (benchmarks/lane_changes.py --rollout-seed 500 / 700
+    # The mobil lane prior (below, the default) reads them, and turns them on whatever this says.
+    # As inputs of the MLP alone (lane_prior "none") they did no better, on validation rollouts (benchmarks/lane_changes.py --rollout-seed 500 / 700
     # --rollouts 4 --train-set lane_incentive=true, lane_changing seed 0; changes per km and
     # median lag gap, aggressive / conservative) it did not do better: experts 1.17, 35 m /
     # 0.46, 138 m and 1.06, 27 m / 0.62, 93 m; off 1.29, 77 m / 0.30, 102 m and 1.67, 49 m /
@@ -136,6 +141,28 @@ class TrainConfig:
     # moved: changes per km, aggressive / conservative, against the experts' 1.17 / 0.46 and
     # 1.06 / 0.62: 0.3 gave 1.09 / 0.30 and 1.85 / 0.43, none 1.29 / 0.30 and 1.67 / 0.50.
     lane_weight_decay: float = 0.0
+    # The lane-change head's prior (LANE_PRIORS). "mobil" (networks.MobilPrior): each side's
+    # logit is MOBIL's incentive criterion on the incentive inputs (lane_incentive's, which it
+    # turns on), in the driver's politeness, threshold and keep-right bias read from c's lane
+    # entries (the population's for the target policy and BC), plus the MLP's output within
+    # ±lane_residual_bound logits. "none": the MLP alone. Why: the MLP alone fitted its training
+    # table (weighted median lag gap of its expected aggressive changes 32.5 m, the experts'
+    # 31.6) but not fresh traffic, where 43 % of its probability fell on moments MOBIL would not
+    # change at, and every driver's accepted gaps regressed to about the same ~60 m.
+    # Chosen on validation (benchmarks/lane_changes.py --demos lc.parquet --rollout-seed 500 /
+    # 700 --rollouts 10 --simulate-vehicles 0 --train-set 'lane_prior="mobil"' --train-set
+    # lane_residual_bound=B, lane_changing seed 0), Style BC against the experts on the same
+    # episodes, changes per km / median lag gap, aggressive and conservative, seed 500 then 700:
+    #   experts            1.05, 41.2 m / 0.47, 101.9 m;  1.14, 32.2 m / 0.53, 84.5 m
+    #   none               1.31, 66.1 m / 0.37,  77.9 m;  1.32, 47.2 m / 0.42, 86.8 m
+    #   mobil, bound 1     0.97, 54.5 m / 0.36, 108.3 m;  1.10, 35.6 m / 0.54, 115.1 m
+    #   mobil, bound 0.5   0.92, 63.4 m / 0.44,  94.6 m;  1.07, 34.9 m / 0.56, 109.2 m
+    # (sums of the 12 rate, lead- and lag-gap errors: none 234 %, bound 1 148 %, bound 0.5
+    # 172 %); open loop on the experts' own rollouts (benchmarks/lane_head_validation.py's NLL,
+    # mnats per row, seeds 500 / 700, training seeds 0 and 1): none 5.81-7.33 / 6.45-8.19,
+    # bound 1 5.20-5.34 / 6.37-6.61, bound 0.5 4.97-5.05 / 6.18-6.27, bound 2 5.80-6.08 / 7.39-7.59.
+    lane_prior: str = "mobil"
+    lane_residual_bound: float = 1.0
     log_std_min: float = -5.0  # clamp of the policy's log standard deviation, normalised accel units
     log_std_max: float = 2.0
     seed: int = 0  # seeds initialisation, shuffling and the warm-up's probes
@@ -171,6 +198,10 @@ class TrainConfig:
             bad.append(f"lane_incentive={self.lane_incentive!r} (choose True or False)")
         if isinstance(self.lane_weight_decay, bool) or not isinstance(self.lane_weight_decay, (int, float)) or not 0.0 <= self.lane_weight_decay <= 10.0:
             bad.append(f"lane_weight_decay={self.lane_weight_decay!r} (must be in [0, 10])")
+        if self.lane_prior not in LANE_PRIORS:
+            bad.append(f"lane_prior={self.lane_prior!r} (choose {' or '.join(LANE_PRIORS)})")
+        if isinstance(self.lane_residual_bound, bool) or not isinstance(self.lane_residual_bound, (int, float)) or not self.lane_residual_bound > 0:
+            bad.append(f"lane_residual_bound={self.lane_residual_bound!r} (logits, must be positive)")
         if not isinstance(self.lane_safety, bool):
             bad.append(f"lane_safety={self.lane_safety!r} (choose True or False)")
         if not self.log_std_min < self.log_std_max:

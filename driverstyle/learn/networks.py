@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from driverstyle.learn.config import IDM_PRIOR_INIT, TrainConfig
+from driverstyle.learn.config import IDM_PRIOR_INIT, LANE_STYLE_DIM, TrainConfig
 from driverstyle.learn.observation import LANE_CLASSES, LANE_INCENTIVE_NAMES, LANE_INPUT_COLUMNS, lane_head_inputs
 from driverstyle.types import GAP_RANGE, DriverstyleError
 
@@ -98,6 +98,70 @@ class IDMPrior(nn.Module):
         return (accel - norm["act_mean"]) / norm["act_std"]
 
 
+#: Initial values of the lane-change head's "mobil" prior (learned from there): politeness p 0.3,
+#: threshold Δa_th 0.2 m/s², keep-right bias Δa_bias 0.1 m/s² (Kesting, Treiber & Helbing 2007's
+#: ranges), sharpness κ 5 per m/s² of incentive margin, and the log-odds of a change against keeping
+#: where the incentive is clear, log(0.1 / 0.9): a decision a second, at 0.1-s steps.
+MOBIL_PRIOR_INIT = {"politeness": 0.3, "threshold": 0.2, "right_bias": 0.1, "sharpness": 5.0, "log_odds": math.log(0.1 / 0.9)}
+#: Largest move of a driver's politeness (in logits), log threshold and bias (m/s²) from the
+#: population's by c's lane entries (tanh): politeness 0.1 against the initial 0.3 is −1.35 logits.
+MOBIL_PRIOR_BOUND = 3.0
+
+
+class MobilPrior(nn.Module):
+    """The lane-change head's "mobil" prior: MOBIL's incentive criterion as log-odds of a change.
+
+    Per side, the incentive margin m = g_own + p·g_follower − Δa_th ∓ Δa_bias (m/s²; g the side's
+    :data:`~driverstyle.learn.observation.LANE_INCENTIVE_NAMES` inputs, the bias taken off a change
+    to the left and added to one to the right, as asymmetric MOBIL's) gives the side's logit
+    log_odds + log σ(κ·m): about exp(log_odds) times as likely as keeping where the incentive is
+    clear, ever less likely below the threshold. p, Δa_th and Δa_bias are a driver's: for a style
+    policy the population's moved by c's :data:`~driverstyle.learn.config.LANE_STYLE_DIM` lane
+    entries (each within :data:`MOBIL_PRIOR_BOUND`, tanh), so that c = 0 is the population; κ and
+    log_odds are shared. It reads the incentive inputs in m/s² through the owning
+    :class:`StyleBCNet`'s lane normalisation (:meth:`use_normalisation`), as :class:`IDMPrior` does."""
+
+    def __init__(self, *, styled: bool, offset: int):
+        super().__init__()
+        init = MOBIL_PRIOR_INIT
+        self.logit_politeness = nn.Parameter(torch.tensor(math.log(init["politeness"] / (1.0 - init["politeness"]))))
+        self.log_threshold = nn.Parameter(torch.tensor(math.log(init["threshold"])))
+        self.right_bias = nn.Parameter(torch.tensor(init["right_bias"]))
+        self.log_sharpness = nn.Parameter(torch.tensor(math.log(init["sharpness"])))
+        self.log_odds = nn.Parameter(torch.tensor(init["log_odds"]))
+        self.per_driver = styled
+        self.offset = offset  # c's first lane entry: after the IDM's log-ratios under the idm prior
+        self._normalisation = None
+
+    def use_normalisation(self, normalisation) -> None:
+        """Read the head's input (mean, std) and log class weights from ``normalisation()`` at every call."""
+        self._normalisation = normalisation
+
+    def driver_params(self, c: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(politeness, threshold m/s², right bias m/s²): scalars for the population, (n,) for ``c``."""
+        logit_p, log_th, bias = self.logit_politeness, self.log_threshold, self.right_bias
+        if c is not None and self.per_driver:
+            move = bounded(c[..., self.offset:self.offset + 3], MOBIL_PRIOR_BOUND)
+            logit_p, log_th, bias = logit_p + move[..., 0], log_th + move[..., 1], bias + move[..., 2]
+        return torch.sigmoid(logit_p), torch.exp(log_th), bias
+
+    def forward(self, lane_x: torch.Tensor, c: torch.Tensor | None) -> torch.Tensor:
+        """Logits (n, 3) of keep, left and right for the head's normalised inputs ``lane_x`` (the
+        incentive inputs last), with the training's log class weights added (the head's logits'
+        units)."""
+        if self._normalisation is None:
+            raise DriverstyleError("this mobil prior belongs to no StyleBCNet: it has no normalisation to work in")
+        mean, std, log_weights = self._normalisation()
+        k = len(LANE_INCENTIVE_NAMES)
+        gain = lane_x[..., -k:] * std[-k:] + mean[-k:]  # left own, left follower, right own, right follower (m/s²)
+        politeness, threshold, bias = self.driver_params(c)
+        margin = torch.stack([gain[..., 0] + politeness * gain[..., 1] - threshold - bias,
+                              gain[..., 2] + politeness * gain[..., 3] - threshold + bias], dim=-1)
+        sides = self.log_odds + nn.functional.logsigmoid(self.log_sharpness.exp() * margin)
+        # Calibrated log-odds, in the training's weighted units: lane_log_probs divides the weights out.
+        return torch.cat([torch.zeros_like(sides[..., :1]), sides], dim=-1) + log_weights
+
+
 def bounded(residual, bound):
     """``bound``·tanh(residual / bound): about ``residual`` when small, never beyond ±``bound``."""
     xp = torch if isinstance(residual, torch.Tensor) else np
@@ -118,14 +182,25 @@ class _GaussianPolicy(nn.Module):
         # The lane-change head ω_lane: the shared features, the normalised neighbour features and
         # (a style policy, with either prior) the style vector c → logits of keep / left / right.
         self.lane: nn.Sequential | None = None
+        self.lane_prior: MobilPrior | None = None
+        self.lane_residual_bound = config.lane_residual_bound  # logits
         if lane_inputs:
             width = config.shared_sizes[-1] + lane_inputs + (config.style_dim if styled else 0)
             self.lane = mlp(width, (*config.policy_sizes, len(LANE_CLASSES)), activate_last=False)
+            if config.lane_prior == "mobil":
+                # c's lane entries follow the IDM's log-ratios; a physics-informed c of the IDM's
+                # alone (style_dim 5) leaves every driver the population's MOBIL parameters.
+                offset = len(IDM_PRIOR_INIT) if config.prior == "idm" else 0
+                per_driver = styled and config.style_dim != offset
+                if per_driver and config.style_dim < offset + LANE_STYLE_DIM:
+                    raise DriverstyleError(f"the mobil lane prior reads {LANE_STYLE_DIM} entries of the style vector after its first {offset}: "
+                                           f"style_dim must be {offset} or at least {offset + LANE_STYLE_DIM}, got {config.style_dim}")
+                self.lane_prior = MobilPrior(styled=per_driver, offset=offset)
 
     def omega(self) -> list[nn.Parameter]:
         """The policy layers' parameters ω (the prior's and the lane-change head's included): what
         the head's optimiser trains."""
-        heads = [self.policy] + [m for m in (self.prior, self.lane) if m is not None]
+        heads = [self.policy] + [m for m in (self.prior, self.lane, self.lane_prior) if m is not None]
         return [p for m in heads for p in m.parameters()]
 
     def lane_logits(self, features: torch.Tensor, lane_x: torch.Tensor, c: torch.Tensor | None = None) -> torch.Tensor:
@@ -141,7 +216,11 @@ class _GaussianPolicy(nn.Module):
             n = len(IDM_PRIOR_INIT)
             c = torch.cat([c[..., :n].detach(), c[..., n:]], dim=-1)
         inputs = [features, lane_x] + ([] if c is None else [c.expand(len(features), -1)])
-        return self.lane(torch.cat(inputs, dim=-1))
+        logits = self.lane(torch.cat(inputs, dim=-1))
+        if self.lane_prior is None:
+            return logits
+        # MOBIL's criterion for left and right against keep, plus the MLP within ±lane_residual_bound.
+        return bounded(logits, self.lane_residual_bound) + self.lane_prior(lane_x, c)
 
     def head(self, features: torch.Tensor, obs: torch.Tensor | None = None, c: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         mean, log_std = self.policy(features).unbind(-1)
@@ -238,8 +317,9 @@ class StyleBCNet(nn.Module):
 
     def __init__(self, *, n_features: int, n_styles: int, config: TrainConfig, with_style: bool, lane_head: bool = False):
         super().__init__()
-        lane_inputs = (len(LANE_INPUT_COLUMNS) + (len(LANE_INCENTIVE_NAMES) if config.lane_incentive else 0)) if lane_head else 0
-        self.lane_incentive = config.lane_incentive
+        # The mobil prior reads the incentive inputs: they are the head's whenever it is on.
+        self.lane_incentive = config.lane_incentive or config.lane_prior == "mobil"
+        lane_inputs = (len(LANE_INPUT_COLUMNS) + (len(LANE_INCENTIVE_NAMES) if self.lane_incentive else 0)) if lane_head else 0
         self.target = TargetPolicy(n_features=n_features, config=config, lane_inputs=lane_inputs)
         self.style: StylePolicy | None = None
         self.style_table: nn.Embedding | None = None
@@ -263,6 +343,8 @@ class StyleBCNet(nn.Module):
         for policy in (self.target, self.style):
             if policy is not None and policy.prior is not None:
                 policy.prior.use_normalisation(self.normalisation)
+            if policy is not None and policy.lane_prior is not None:
+                policy.lane_prior.use_normalisation(self.lane_input_normalisation)
 
     @property
     def has_lane_head(self) -> bool:
@@ -285,6 +367,12 @@ class StyleBCNet(nn.Module):
         weights = share ** -class_power
         weights /= float((share * weights).sum())
         self.lane_log_weights.copy_(torch.as_tensor(np.log(weights)))
+
+    def lane_input_normalisation(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(mean, std) of the head's inputs and its log class weights: what :class:`MobilPrior`
+        reads its m/s² back through and expresses its logits in (a bound method, so that a copy
+        of the net reads the copy's buffers)."""
+        return self.lane_mean, self.lane_std, self.lane_log_weights
 
     def lane_x(self, lane_raw: np.ndarray, obs_raw: np.ndarray, device=None) -> torch.Tensor:
         """The head's normalised inputs from raw neighbour inputs ``lane_raw``
