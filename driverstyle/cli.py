@@ -146,7 +146,7 @@ def _cmd_train(args) -> int:
         raise _bad_path(out)
     table = read_table(args.table)
     # Flags left unset take the defaults for this table (driverstyle.learn.recipe.default_config).
-    given = {k: getattr(args, k) for k in ("style_dim", "k", "lr", "style_lr", "epochs", "batch_size", "seed", "prior", "lane_changes")}
+    given = {k: getattr(args, k) for k in ("style_dim", "k", "lr", "style_lr", "epochs", "batch_size", "seed", "prior", "lane_changes", "lane_prior")}
     given = {k: v for k, v in given.items() if v is not None}
     given["shared_sizes"] = tuple(args.shared_sizes)
     given["policy_sizes"] = tuple(args.policy_sizes)
@@ -506,6 +506,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_stats)
 
     from driverstyle.learn.config import LANE_STYLE_DIM
+    from driverstyle.learn.config import LANE_PRIORS
     from driverstyle.learn.model import ALGOS, PRIORS, TrainConfig
 
     defaults = TrainConfig()
@@ -531,6 +532,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lane-changes", action=argparse.BooleanOptionalAction, default=None,
                    help="stylebc, bc: learn lane-change decisions too (a keep/left/right head beside accel; the table needs "
                         "the lane-change columns); default: on exactly when the table has lane changes")
+    p.add_argument("--lane-prior", choices=LANE_PRIORS, default=None,
+                   help=f"lane-change head: mobil (MOBIL's incentive criterion in each driver's politeness, threshold and "
+                        f"keep-right bias, plus a bounded learned residual) or none (a network alone); default: {defaults.lane_prior}")
     p.add_argument("--style-dim", type=_in(COUNT), default=None,
                    help=f"d, length of a style vector (default: {defaults.style_dim}; with the idm prior 5, its IDM log-ratios, "
                         f"and {LANE_STYLE_DIM} more for the lane-change head when it has one)")

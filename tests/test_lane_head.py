@@ -619,3 +619,20 @@ def test_the_mobil_prior_learns_each_drivers_lane_change_parameters_and_keeps_th
     np.testing.assert_allclose(old.lane_change_probs(features, lanes), plain.lane_change_probs(features, lanes), atol=1e-6)
     with pytest.raises(DriverstyleError, match="style_dim must be 5 or at least 8"):
         train(recording, config=TrainConfig(**{**SMALL, "epochs": 1}, prior="idm", style_dim=6, lane_prior="mobil"), progress=False)
+
+
+def test_train_lane_prior_flag_sets_the_heads_prior(recording, tmp_path, capsys):
+    """``train --lane-prior none`` writes a head without the mobil prior (the default has it); an
+    unknown prior is refused in one line with exit 2, nothing written."""
+    from driverstyle.cli import main
+
+    path = tmp_path / "lc.parquet"
+    recording.to_parquet(path)
+    for prior in ("none", None):
+        out = tmp_path / f"{prior}.pt"
+        assert main(["train", str(path), "--out", str(out), "--epochs", "1", "--quiet"] + (["--lane-prior", prior] if prior else [])) == 0
+        model = load(out)
+        assert model.config.lane_prior == (prior or "mobil") and (model.net.style.lane_prior is None) == (prior == "none")
+    with pytest.raises(SystemExit) as exc:
+        main(["train", str(path), "--out", str(tmp_path / "x.pt"), "--lane-prior", "idm", "--quiet"])
+    assert exc.value.code == 2 and "--lane-prior" in capsys.readouterr().err and not (tmp_path / "x.pt").exists()
