@@ -49,6 +49,7 @@ def _compare(test, model, idm: dict, min_overlap: float) -> dict:
         positions.append({"position": a["position"], "chains": a["chains"], "learned": a, "idm": b, "spacing_ratio": ratio})
     last = positions[-1]
     std = last["learned"]["speed_std_ratio"]
+    last["learned"]["speed_std_ratio_interval"] = last_std_interval(learned)
     return {
         "chains": len(learned.chains),
         "cars": sorted({len(c.segments) for c in learned.chains}),
@@ -62,6 +63,23 @@ def _compare(test, model, idm: dict, min_overlap: float) -> dict:
             "last_speed_std_within": std is not None and 1 / TARGET_STD <= std <= TARGET_STD,
         },
     }
+
+
+def last_std_interval(replay, *, resamples: int = 2000, seed: int = 0) -> list[float] | None:
+    """95 % interval of the last cars' speed std ratio (mean simulated / mean recorded over the
+    chains, as ``by_position``'s) by a bootstrap over the chains; None when a last car collided
+    (the ratio has no figure then)."""
+    import numpy as np
+
+    cars = replay.cars()
+    last = cars[cars["last"]]
+    sim, obs = last["speed_std_sim"].to_numpy(), last["speed_std_obs"].to_numpy()
+    if np.isnan(sim).any() or not len(sim):
+        return None
+    rng = np.random.default_rng(seed)
+    draws = rng.integers(0, len(sim), size=(resamples, len(sim)))
+    ratios = sim[draws].mean(axis=1) / obs[draws].mean(axis=1)
+    return [float(v) for v in np.percentile(ratios, [2.5, 97.5])]
 
 
 def run(*, ngsim: Path = DEFAULT_NGSIM, model: Path | None = None, profiles: Path | None = None,
@@ -129,8 +147,10 @@ def show(name: str, part: dict) -> None:
     print(f"  collision-free chains: learned {cf['learned']:.0%}, IDM {cf['idm']:.0%} (target 100 %) "
           f"{'ok' if checks['collision_free_100'] else 'MISSED'}")
     print(f"  learned / IDM spacing RMSE <= {TARGET_RATIO} at every position: {'ok' if checks['spacing_ratio_every_position'] else 'MISSED'}")
+    interval = last.get("speed_std_ratio_interval")
     print(f"  last car's speed std, simulated / recorded (learned): {_fmt(last['speed_std_ratio'])} "
-          f"(target {1 / TARGET_STD:.2f}–{TARGET_STD}) {'ok' if checks['last_speed_std_within'] else 'MISSED'}")
+          + (f"(95 % over the chains {interval[0]:.2f}–{interval[1]:.2f}) " if interval else "")
+          + f"(target {1 / TARGET_STD:.2f}–{TARGET_STD}) {'ok' if checks['last_speed_std_within'] else 'MISSED'}")
 
 
 def main() -> None:

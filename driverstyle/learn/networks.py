@@ -98,10 +98,11 @@ class IDMPrior(nn.Module):
         return (accel - norm["act_mean"]) / norm["act_std"]
 
 
-#: Initial values of the lane-change head's "mobil" prior (learned from there): politeness p 0.3,
-#: threshold Δa_th 0.2 m/s², keep-right bias Δa_bias 0.1 m/s² (Kesting, Treiber & Helbing 2007's
-#: ranges), sharpness κ 5 per m/s² of incentive margin, and the log-odds of a change against keeping
-#: where the incentive is clear, log(0.1 / 0.9): a decision a second, at 0.1-s steps.
+#: Initial values of the lane-change head's "mobil" prior (learned from there, chosen up front,
+#: between the built-in styles' and of MOBIL's usual magnitudes): politeness p 0.3, threshold
+#: Δa_th 0.2 m/s², keep-right bias Δa_bias 0.1 m/s², sharpness κ 5 per m/s² of incentive margin,
+#: and the log-odds of a change against keeping where the incentive is clear, log(0.1 / 0.9):
+#: a decision a second, at 0.1-s steps.
 MOBIL_PRIOR_INIT = {"politeness": 0.3, "threshold": 0.2, "right_bias": 0.1, "sharpness": 5.0, "log_odds": math.log(0.1 / 0.9)}
 #: Largest move of a driver's politeness (in logits), log threshold and bias (m/s²) from the
 #: population's by c's lane entries (tanh): politeness 0.1 against the initial 0.3 is −1.35 logits.
