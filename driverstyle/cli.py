@@ -505,8 +505,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print a JSON list, one object per group")
     p.set_defaults(func=_cmd_stats)
 
-    from driverstyle.learn.config import LANE_STYLE_DIM
-    from driverstyle.learn.config import LANE_PRIORS
+    from driverstyle.learn.config import LANE_PRIORS, LANE_STYLE_DIM
     from driverstyle.learn.model import ALGOS, PRIORS, TrainConfig
 
     defaults = TrainConfig()

@@ -121,9 +121,10 @@ class TrainConfig:
     # the raw gaps and speeds, so that a driver's politeness and threshold (how much of the new
     # follower's loss it weighs, how much gain it asks) are one weighting away for c to set.
     # The mobil lane prior (below, the default) reads them, and turns them on whatever this says.
-    # As inputs of the MLP alone (lane_prior "none") they did no better, on validation rollouts (benchmarks/lane_changes.py --rollout-seed 500 / 700
-    # --rollouts 4 --train-set lane_incentive=true, lane_changing seed 0; changes per km and
-    # median lag gap, aggressive / conservative) it did not do better: experts 1.17, 35 m /
+    # As inputs of the MLP alone (lane_prior "none") they did no better on validation rollouts
+    # (benchmarks/lane_changes.py --rollout-seed 500 / 700 --rollouts 4 --train-set
+    # lane_incentive=true, lane_changing seed 0; changes per km and median lag gap,
+    # aggressive / conservative): experts 1.17, 35 m /
     # 0.46, 138 m and 1.06, 27 m / 0.62, 93 m; off 1.29, 77 m / 0.30, 102 m and 1.67, 49 m /
     # 0.50, 86 m; on 1.08, 56 m / 0.30, 102 m and 1.89, 69 m / 0.55, 86 m (pooled aggressive
     # +33 % off, +34 % on). The clones' rate moves between the two traffic seeds by more than
