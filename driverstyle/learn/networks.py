@@ -88,7 +88,7 @@ class IDMPrior(nn.Module):
         if c is None or not self.per_driver:
             return self.log_params
         c = c[..., :len(IDM_PRIOR_INIT)]  # entries past the IDM's are the lane-change head's alone
-        return self.log_params + self.bound * torch.tanh(c / self.bound)
+        return self.log_params + bounded(c, self.bound)
 
     def forward(self, x: torch.Tensor, c: torch.Tensor | None) -> torch.Tensor:
         """The prior's acceleration in normalised units, for normalised observations ``x``."""
