@@ -279,6 +279,8 @@ def test_bc_and_the_physics_informed_policy_learn_the_head_too(recording, algo, 
     if prior == "idm":
         # The closed loop copies the population policy into the style policy (idm prior): the
         # two lane-change heads differ in width, each keeps its own, and the head is not trained there.
+        import torch
+
         from driverstyle.learn.finetune import FinetuneConfig, finetune_replay
 
         tuned = finetune_replay(model, recording, config=FinetuneConfig(steps=2, seed=0, style_l2=1.0), progress=False)
@@ -287,7 +289,11 @@ def test_bc_and_the_physics_informed_policy_learn_the_head_too(recording, algo, 
         n = len(IDM_PRIOR_INIT)
         np.testing.assert_array_equal(tuned.style_vectors[:, n:], model.style_vectors[:, n:])
         assert not np.array_equal(tuned.style_vectors[:, :n], model.style_vectors[:, :n])
-        np.testing.assert_allclose(tuned.lane_change_probs(features, lanes), model.lane_change_probs(features, lanes), atol=1e-6)
+        # The head's own weights are left as they were (its probabilities follow the tuned IDM,
+        # which weighs a driver's own gain).
+        for name, value in model.net.state_dict().items():
+            if ".lane" in name or name.startswith("lane_"):
+                torch.testing.assert_close(tuned.net.state_dict()[name], value, rtol=0, atol=0, msg=name)
 
 
 def test_a_physics_informed_style_vectors_lane_entries_move_the_lane_change_head_alone(recording, tmp_path):

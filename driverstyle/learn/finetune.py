@@ -423,8 +423,10 @@ def finetune_replay(model: StyleBCModel, table: pd.DataFrame, *, config: Finetun
         for label, groups, loss_of in stages:
             if from_target and loss_of is style_loss:
                 with torch.no_grad():
-                    # The lane-change heads differ in width (the style one also takes c): each keeps its own.
-                    state = {k: v for k, v in net.target.state_dict().items() if not k.startswith("lane.")}
+                    # Each policy keeps its own lane-change head: the MLPs differ in width (the
+                    # style one also takes c), and the style's mobil prior is the base its drivers'
+                    # lane entries move (the target's is the population's own fit).
+                    state = {k: v for k, v in net.target.state_dict().items() if not k.startswith(("lane.", "lane_prior."))}
                     net.style.load_state_dict({**net.style.state_dict(), **state})
                     net.style_table.weight[:, :tuned_entries].zero_()  # every driver starts as the population
             for p in net.parameters():
