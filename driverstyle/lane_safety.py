@@ -18,16 +18,28 @@ REFERENCE_IDM = dict(accel=1.5, decel=2.5, tau=1.5, min_gap=2.5, delta=4.0)  # m
 MAX_BRAKING_IMPOSED = 2.0
 
 
-def interaction_braking(speed: np.ndarray, gap: np.ndarray, leader_speed: np.ndarray) -> np.ndarray:
-    """The braking (m/s², ≥ 0) :data:`REFERENCE_IDM`'s interaction term asks of a driver at
-    ``speed`` behind a leader at ``leader_speed`` ``gap`` m ahead (NaN gap: none, 0): a·(s*/s)²,
-    MOBIL's "imposed" deceleration without the free-road term, which a lane change leaves as it was."""
-    p = REFERENCE_IDM
+def interaction_braking(speed, gap, leader_speed, *, accel=REFERENCE_IDM["accel"], decel=REFERENCE_IDM["decel"],
+                        tau=REFERENCE_IDM["tau"], min_gap=REFERENCE_IDM["min_gap"]):
+    """The braking (m/s², ≥ 0) an IDM's interaction term asks of a driver at ``speed`` behind a
+    leader at ``leader_speed`` ``gap`` m ahead (NaN gap: none, 0): a·(s*/s)², MOBIL's "imposed"
+    deceleration without the free-road term, which a lane change leaves as it was. The IDM is
+    :data:`REFERENCE_IDM` unless ``accel``, ``decel`` (m/s²), ``tau`` (s) and ``min_gap`` (m) say
+    otherwise (a driver's own, for its own gain). numpy arrays or torch tensors; a NaN gap beside
+    a finite leader speed gives no NaN gradient (the term is taken on a stand-in gap, then dropped)."""
+    xp = _array_module(speed)
     dv = speed - leader_speed
-    s_star = p["min_gap"] + np.maximum(0.0, speed * p["tau"] + speed * dv / (2.0 * np.sqrt(p["accel"] * p["decel"])))
-    with np.errstate(invalid="ignore", divide="ignore"):
-        braking = p["accel"] * (s_star / np.maximum(gap, 1e-3)) ** 2
-    return np.where(np.isnan(gap), 0.0, braking)
+    s_star = min_gap + xp.maximum(0.0 * dv, speed * tau + speed * dv / (2.0 * (accel * decel) ** 0.5))
+    present = ~xp.isnan(gap) & ~xp.isnan(dv)
+    room = xp.where(present, gap, 1.0).clip(min=1e-3)
+    return xp.where(present, accel * (s_star / room) ** 2, 0.0)
+
+
+def _array_module(value):
+    """torch for a tensor, numpy otherwise (torch imported only when it already is)."""
+    import sys
+
+    torch = sys.modules.get("torch")
+    return torch if torch is not None and isinstance(value, torch.Tensor) else np
 
 
 def safe_sides(neighbours: dict[str, np.ndarray], speed: np.ndarray, *,

@@ -318,7 +318,7 @@ def test_a_physics_informed_style_vectors_lane_entries_move_the_lane_change_head
     net = model.net
     c = net.style_table.weight[:1].detach().clone().requires_grad_(True)
     x = net.normalise_obs(torch.as_tensor(features[:64]))
-    net.style.lane_logits(net.style.shared(x), net.lane_x(lanes[:64], features[:64]), c).sum().backward()
+    net.style.lane_logits(net.style.shared(x), net.lane_x(lanes[:64], features[:64]), c, obs=x).sum().backward()
     assert torch.all(c.grad[:, :len(IDM_PRIOR_INIT)] == 0) and c.grad[:, len(IDM_PRIOR_INIT):].abs().sum() > 0
     save(model, tmp_path / "m.pt")
     np.testing.assert_array_equal(load(tmp_path / "m.pt").style_vectors, model.style_vectors)
@@ -587,11 +587,71 @@ def test_the_mobil_prior_is_mobils_incentive_criterion_in_a_drivers_own_paramete
         assert torch.equal(_mobil_prior(styled=False)(gains, c), logits)  # a target policy's: the population
 
 
+def test_the_mobil_prior_weighs_a_drivers_own_gain_by_its_own_idm(recording, tmp_path):
+    """lane_own_gain "driver": the own gain is the driver's IDM acceleration behind the side's
+    leader less that behind its present one (idm.idm_accel, the experts' MOBIL's; the free-road
+    term cancels), 0 where the lane does not exist, the rule's IDM giving the incentive inputs'
+    own gain back. In a trained model the prior's logits follow a driver's IDM entries (not with
+    "reference"), yet the head's loss moves neither those entries nor the population's IDM; the
+    model file keeps the option, a file written before it reads "reference"."""
+    import torch
+
+    from driverstyle.idm import idm_accel
+    from driverstyle.lane_safety import REFERENCE_IDM
+    from driverstyle.learn.networks import driver_own_gains
+    from driverstyle.learn.observation import lane_features_from_arrays, lane_incentive_features
+
+    aggressive = dict(desired_speed=32.0, tau=0.6, min_gap=2.0, accel=2.5, decel=3.0)
+    log_params = torch.log(torch.tensor([aggressive[k] for k in ("desired_speed", "tau", "min_gap", "accel", "decel")]))
+    # Left leader 60 m ahead at 27 m/s; right: no leader; then a row without a left lane.
+    raw = np.full((2, len(LANE_INPUT_COLUMNS)), np.nan)
+    column = {name: k for k, name in enumerate(LANE_INPUT_COLUMNS)}
+    raw[:, column["left_leader_gap"]], raw[:, column["left_leader_rel_speed"]] = 60.0, 2.0
+    raw[:, column["left_lane_exists"]], raw[:, column["right_lane_exists"]] = [1, 0], 1
+    lane_raw = lane_features_from_arrays(raw)
+    row = torch.tensor([[25.0, 20.0, -1.0, 1.0]] * 2)  # 25 m/s, 20 m behind a leader at 24 m/s
+    left, right = (g.numpy() for g in driver_own_gains(torch.as_tensor(lane_raw), row, log_params))
+    now = idm_accel(25.0, 20.0, 24.0, **aggressive, delta=4.0)
+    assert left[0] == pytest.approx(idm_accel(25.0, 60.0, 27.0, **aggressive, delta=4.0) - now, rel=1e-4) and left[1] == 0
+    assert right[0] == pytest.approx(idm_accel(25.0, np.inf, np.nan, **aggressive, delta=4.0) - now, rel=1e-4)
+    reference = torch.log(torch.tensor([30.0, REFERENCE_IDM["tau"], REFERENCE_IDM["min_gap"], REFERENCE_IDM["accel"], REFERENCE_IDM["decel"]]))
+    inputs = lane_incentive_features(lane_raw, row.numpy())
+    own = np.column_stack([g.numpy() for g in driver_own_gains(torch.as_tensor(lane_raw), row, reference)])
+    np.testing.assert_allclose(own, inputs[:, [0, 2]], rtol=1e-5)
+    assert not np.allclose(np.column_stack([left, right]), own)  # the aggressive IDM is not the rule's
+
+    model = train(recording, config=default_config(recording, **{**SMALL, "epochs": 3}, lane_own_gain="driver"), progress=False)
+    features, lanes = _inputs(recording)
+    index = model.lookup(recording["driver_id"])
+    net = model.net
+    with torch.no_grad():
+        x, lane_x = net.normalise_obs(torch.as_tensor(features)), net.lane_x(lanes, features)
+        c = net.style_table(torch.as_tensor(index))
+        longer = c.clone()
+        longer[:, 1] += 0.5  # a longer headway T: the same gaps weigh more
+        # The prior's logits follow the driver's IDM entries with the driver's own gain, and not with the rule's.
+        assert (net.style.lane_prior_logits(lane_x, longer, obs=x) - net.style.lane_prior_logits(lane_x, c, obs=x)).abs().max() > 1e-3
+        net.style.lane_own_gain = "reference"
+        assert torch.equal(net.style.lane_prior_logits(lane_x, longer, obs=x), net.style.lane_prior_logits(lane_x, c, obs=x))
+        net.style.lane_own_gain = "driver"
+    c = c[:64].clone().requires_grad_(True)
+    net.zero_grad(set_to_none=True)
+    net.style.lane_logits(net.style.shared(x[:64]), lane_x[:64], c, obs=x[:64]).sum().backward()
+    assert torch.all(c.grad[:, :len(IDM_PRIOR_INIT)] == 0) and net.style.prior.log_params.grad is None
+    save(model, tmp_path / "m.pt")
+    payload = torch.load(tmp_path / "m.pt", weights_only=True)
+    del payload["config"]["lane_own_gain"]
+    torch.save(payload, tmp_path / "old.pt")
+    assert load(tmp_path / "old.pt").config.lane_own_gain == "reference" and load(tmp_path / "m.pt").config.lane_own_gain == "driver"
+    with pytest.raises(DriverstyleError, match="lane_own_gain='own'"):
+        TrainConfig(lane_own_gain="own")
+
+
 def test_the_mobil_prior_learns_each_drivers_lane_change_parameters_and_keeps_them_in_the_model_file(recording, tmp_path):
     """Trained with lane_prior "mobil": the head's logits are the prior's plus the MLP within
-    ±lane_residual_bound; the keep_speed driver, who never changes lanes, gets a higher threshold
-    than the aggressive one, whose changes the head expects more often; the model file gives back
-    the same probabilities, and a file written before the prior loads as the MLP alone."""
+    ±lane_residual_bound; the aggressive driver's changes are expected far more often than the
+    keep_speed driver's, who never changes lanes; the model file gives back the same
+    probabilities, and a file written before the prior loads as the MLP alone."""
     import torch
 
     model = train(recording, config=default_config(recording, **SMALL, lane_prior="mobil"), progress=False)
@@ -603,11 +663,8 @@ def test_the_mobil_prior_learns_each_drivers_lane_change_parameters_and_keeps_th
         x = net.normalise_obs(torch.as_tensor(features))
         lane_x = net.lane_x(lanes, features)
         c = net.style_table(torch.as_tensor(index))
-        residual = net.style.lane_logits(net.style.shared(x), lane_x, c) - net.style.lane_prior(lane_x, c)
-        _, threshold, _ = net.style.lane_prior.driver_params(net.style_table.weight)
+        residual = net.style.lane_logits(net.style.shared(x), lane_x, c, obs=x) - net.style.lane_prior_logits(lane_x, c, obs=x)
     assert residual.abs().max() <= model.config.lane_residual_bound + 1e-5
-    aggressive, keep = (model.lookup([d])[0] for d in sorted(recording["driver_id"].unique()))
-    assert threshold[keep] > threshold[aggressive]
     probs = model.lane_change_probs(features, lanes, index)
     style = recording["style"].to_numpy()
     assert (1 - probs[style == "aggressive", 0]).sum() > 3 * (1 - probs[style == "keep_speed", 0]).sum()

@@ -38,6 +38,10 @@ LANE_STYLE_DIM: int = 3
 #: criterion in a driver's own politeness, threshold and keep-right bias, plus a bounded learned
 #: residual: ``networks.MobilPrior``).
 LANE_PRIORS: tuple[str, ...] = ("none", "mobil")
+#: Whose IDM weighs a driver's own gain in the "mobil" prior: "driver" (its own, the idm
+#: prior's parameters of that driver; the rule's where the policy has no idm prior) or
+#: "reference" (the rule's, :data:`driverstyle.lane_safety.REFERENCE_IDM`, as the incentive inputs).
+LANE_OWN_GAINS: tuple[str, ...] = ("driver", "reference")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -164,6 +168,18 @@ class TrainConfig:
     # bound 1 5.20-5.34 / 6.37-6.61, bound 0.5 4.97-5.05 / 6.18-6.27, bound 2 5.80-6.08 / 7.39-7.59.
     lane_prior: str = "mobil"
     lane_residual_bound: float = 1.0
+    # Whose IDM weighs the mobil prior's own gain (LANE_OWN_GAINS). "driver" is MOBIL's own form
+    # and fits the experts' decisions better open loop: on their fresh rollouts (seeds 500 / 700,
+    # benchmarks/lane_head_validation.py --powers 1 --experts-seed S, training seeds 0 and 1) NLL
+    # 4.88-4.93 / 5.99-6.19 mnats per row against 5.20-5.34 / 6.37-6.61, the weighted median lag
+    # gap of its expected aggressive changes 41.2 / 28.4 m against 55.0 / 31.9 m (the experts'
+    # 41.2 / 32.2), aggressive politeness 0.13-0.21 against 0.22-0.46 (true 0.1). Closed loop,
+    # what issue 20 checks (benchmarks/lane_changes.py --demos lc.parquet --rollout-seed S
+    # --rollouts 10 --simulate-vehicles 0 --train-set 'lane_own_gain="G"'), it did not do better:
+    # the sum of the 12 relative errors (rates, median lead and lag gaps, aggressive and
+    # conservative) at seeds 500 / 600 / 700 / 800 was 95 / 71 / 75 / 108 % for "driver"
+    # against 79 / 74 / 69 / 90 % for "reference" (350 against 312 %), so "reference" stays.
+    lane_own_gain: str = "reference"
     log_std_min: float = -5.0  # clamp of the policy's log standard deviation, normalised accel units
     log_std_max: float = 2.0
     seed: int = 0  # seeds initialisation, shuffling and the warm-up's probes
@@ -203,6 +219,8 @@ class TrainConfig:
             bad.append(f"lane_prior={self.lane_prior!r} (choose {' or '.join(LANE_PRIORS)})")
         if isinstance(self.lane_residual_bound, bool) or not isinstance(self.lane_residual_bound, (int, float)) or not self.lane_residual_bound > 0:
             bad.append(f"lane_residual_bound={self.lane_residual_bound!r} (logits, must be positive)")
+        if self.lane_own_gain not in LANE_OWN_GAINS:
+            bad.append(f"lane_own_gain={self.lane_own_gain!r} (choose {' or '.join(LANE_OWN_GAINS)})")
         if not isinstance(self.lane_safety, bool):
             bad.append(f"lane_safety={self.lane_safety!r} (choose True or False)")
         if not self.log_std_min < self.log_std_max:

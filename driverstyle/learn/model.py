@@ -194,10 +194,10 @@ class StyleBCModel:
             lane_raw = torch.from_numpy(raw)
             sides = self._open_sides(raw, obs, since_change, rule_inputs)
             lane_x, mask = net.lane_x(raw, obs), lane_mask(lane_raw, sides=None if sides is None else torch.from_numpy(sides))
-            probs = lane_log_probs(net.target.lane_logits(net.target.shared(x), lane_x), mask, net.lane_log_weights).exp()
+            probs = lane_log_probs(net.target.lane_logits(net.target.shared(x), lane_x, obs=x), mask, net.lane_log_weights).exp()
             if rows is not None and net.style is not None and (weights > 0).any():
                 c = net.style_table(rows)
-                style = lane_log_probs(net.style.lane_logits(net.style.shared(x), lane_x, c), mask, net.lane_log_weights).exp()
+                style = lane_log_probs(net.style.lane_logits(net.style.shared(x), lane_x, c, obs=x), mask, net.lane_log_weights).exp()
                 probs = probs + torch.as_tensor(weights, dtype=probs.dtype)[:, None] * (style - probs)
         return probs.numpy().astype(np.float64)
 

@@ -18,7 +18,7 @@ import torch
 from torch import nn
 
 from driverstyle.learn.config import IDM_PRIOR_INIT, LANE_STYLE_DIM, TrainConfig
-from driverstyle.learn.observation import LANE_CLASSES, LANE_INCENTIVE_NAMES, LANE_INPUT_COLUMNS, lane_head_inputs
+from driverstyle.learn.observation import LANE_CLASSES, LANE_INCENTIVE_NAMES, LANE_INPUT_COLUMNS, lane_head_inputs, own_lane_gains
 from driverstyle.types import GAP_RANGE, DriverstyleError
 
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
@@ -90,10 +90,15 @@ class IDMPrior(nn.Module):
         c = c[..., :len(IDM_PRIOR_INIT)]  # entries past the IDM's are the lane-change head's alone
         return self.log_params + bounded(c, self.bound)
 
+    def current_row(self, x: torch.Tensor) -> torch.Tensor:
+        """The current row's raw speed (m/s), gap (m), relative speed (m/s) and has_leader, (..., 4),
+        of normalised observations ``x``."""
+        norm = self.normalisation()
+        return x[..., :4] * norm["obs_std"][:4] + norm["obs_mean"][:4]
+
     def forward(self, x: torch.Tensor, c: torch.Tensor | None) -> torch.Tensor:
         """The prior's acceleration in normalised units, for normalised observations ``x``."""
-        norm = self.normalisation()
-        raw = x[..., :3] * norm["obs_std"][:3] + norm["obs_mean"][:3]  # speed, gap, relative speed of the current row
+        norm, raw = self.normalisation(), self.current_row(x)
         accel = idm_prior_accel(raw[..., 0], raw[..., 1], raw[..., 2], self.driver_log_params(c), max_decel=self.max_decel)
         return (accel - norm["act_mean"]) / norm["act_std"]
 
@@ -114,7 +119,8 @@ class MobilPrior(nn.Module):
 
     Per side, the incentive margin m = g_own + p·g_follower − Δa_th ∓ Δa_bias (m/s²; g the side's
     :data:`~driverstyle.learn.observation.LANE_INCENTIVE_NAMES` inputs, the bias taken off a change
-    to the left and added to one to the right, as asymmetric MOBIL's) gives the side's logit
+    to the left and added to one to the right, as asymmetric MOBIL's; with ``driver_idm`` g_own is
+    the driver's own IDM's, as a MOBIL driver weighs its own gain) gives the side's logit
     log_odds + log σ(κ·m): about exp(log_odds) times as likely as keeping where the incentive is
     clear, ever less likely below the threshold. p, Δa_th and Δa_bias are a driver's: for a style
     policy the population's moved by c's :data:`~driverstyle.learn.config.LANE_STYLE_DIM` lane
@@ -146,21 +152,49 @@ class MobilPrior(nn.Module):
             logit_p, log_th, bias = logit_p + move[..., 0], log_th + move[..., 1], bias + move[..., 2]
         return torch.sigmoid(logit_p), torch.exp(log_th), bias
 
-    def forward(self, lane_x: torch.Tensor, c: torch.Tensor | None) -> torch.Tensor:
+    def forward(self, lane_x: torch.Tensor, c: torch.Tensor | None,
+                driver_idm: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
         """Logits (n, 3) of keep, left and right for the head's normalised inputs ``lane_x`` (the
         incentive inputs last), with the training's log class weights added (the head's logits'
-        units)."""
+        units). ``driver_idm``: (the current row's raw speed, gap, relative speed, has_leader
+        (n, 4), :meth:`IDMPrior.current_row`; the driver's log IDM parameters (5,) or (n, 5),
+        :meth:`IDMPrior.driver_log_params`), for the own gain by the driver's IDM; None: the
+        rule's IDM (the incentive inputs' own)."""
         if self._normalisation is None:
             raise DriverstyleError("this mobil prior belongs to no StyleBCNet: it has no normalisation to work in")
         mean, std, log_weights = self._normalisation()
         k = len(LANE_INCENTIVE_NAMES)
         gain = lane_x[..., -k:] * std[-k:] + mean[-k:]  # left own, left follower, right own, right follower (m/s²)
+        if driver_idm is not None:
+            n = len(LANE_INPUT_COLUMNS)
+            own = driver_own_gains(lane_x[..., :n] * std[:n] + mean[:n], *driver_idm)
+            gain = torch.stack([own[0], gain[..., 1], own[1], gain[..., 3]], dim=-1)
         politeness, threshold, bias = self.driver_params(c)
         margin = torch.stack([gain[..., 0] + politeness * gain[..., 1] - threshold - bias,
                               gain[..., 2] + politeness * gain[..., 3] - threshold + bias], dim=-1)
         sides = self.log_odds + nn.functional.logsigmoid(self.log_sharpness.exp() * margin)
         # Calibrated log-odds, in the training's weighted units: lane_log_probs divides the weights out.
         return torch.cat([torch.zeros_like(sides[..., :1]), sides], dim=-1) + log_weights
+
+
+#: m: a gap read back from the normalised inputs this close to GAP_RANGE is the head's "none"
+#: (float32's round trip moves 200 m by a few mm; no real gap lies within it).
+_NONE_TOLERANCE = 0.01
+
+
+def driver_own_gains(lane_raw: torch.Tensor, row: torch.Tensor, log_params: torch.Tensor) -> list[torch.Tensor]:
+    """MOBIL's own gain per side (left, right; m/s²) by a driver's IDM (``log_params``: log v0, T,
+    s0, a, b, (5,) or (n, 5)), on the head's raw neighbour inputs ``lane_raw`` (n, 10) and the
+    current row ``row`` (n, 4: speed, gap, relative speed, has_leader):
+    :func:`~driverstyle.learn.observation.own_lane_gains` in torch."""
+    _, tau, min_gap, accel, decel = log_params.exp().unbind(-1)
+    speed, gap, relative, has_leader = row.unbind(-1)
+
+    def none(g):
+        return torch.where(g < GAP_RANGE - _NONE_TOLERANCE, g, torch.full_like(g, math.nan))
+
+    return own_lane_gains(lane_raw, speed, torch.where(has_leader > 0.5, none(gap), torch.full_like(gap, math.nan)), speed + relative, none,
+                          accel=accel, decel=decel, tau=tau, min_gap=min_gap)
 
 
 def bounded(residual, bound):
@@ -185,6 +219,7 @@ class _GaussianPolicy(nn.Module):
         self.lane: nn.Sequential | None = None
         self.lane_prior: MobilPrior | None = None
         self.lane_residual_bound = config.lane_residual_bound  # logits
+        self.lane_own_gain = config.lane_own_gain
         if lane_inputs:
             width = config.shared_sizes[-1] + lane_inputs + (config.style_dim if styled else 0)
             self.lane = mlp(width, (*config.policy_sizes, len(LANE_CLASSES)), activate_last=False)
@@ -204,10 +239,12 @@ class _GaussianPolicy(nn.Module):
         heads = [self.policy] + [m for m in (self.prior, self.lane, self.lane_prior) if m is not None]
         return [p for m in heads for p in m.parameters()]
 
-    def lane_logits(self, features: torch.Tensor, lane_x: torch.Tensor, c: torch.Tensor | None = None) -> torch.Tensor:
-        """Raw logits (n, 3) of the lane-change head on shared features and normalised neighbour
-        features ``lane_x`` (and c for a style policy); :meth:`StyleBCNet.lane_log_probs` turns
-        them into calibrated log-probabilities."""
+    def lane_logits(self, features: torch.Tensor, lane_x: torch.Tensor, c: torch.Tensor | None = None, *,
+                    obs: torch.Tensor) -> torch.Tensor:
+        """Raw logits (n, 3) of the lane-change head on shared features, normalised neighbour
+        features ``lane_x`` and the normalised observations ``obs`` the features came from (and c
+        for a style policy); :meth:`StyleBCNet.lane_log_probs` turns them into calibrated
+        log-probabilities."""
         if self.lane is None:
             raise DriverstyleError("this policy has no lane-change head; train on a table with lane changes")
         if c is not None and self.prior is not None:
@@ -221,7 +258,16 @@ class _GaussianPolicy(nn.Module):
         if self.lane_prior is None:
             return logits
         # MOBIL's criterion for left and right against keep, plus the MLP within ±lane_residual_bound.
-        return bounded(logits, self.lane_residual_bound) + self.lane_prior(lane_x, c)
+        return bounded(logits, self.lane_residual_bound) + self.lane_prior_logits(lane_x, c, obs=obs)
+
+    def lane_prior_logits(self, lane_x: torch.Tensor, c: torch.Tensor | None = None, *, obs: torch.Tensor) -> torch.Tensor:
+        """The mobil prior's part of :meth:`lane_logits` (same arguments but the features)."""
+        driver_idm = None
+        if self.lane_own_gain == "driver" and self.prior is not None:
+            # The driver's own IDM weighs its own gain. Detached: the head moves neither c's IDM
+            # entries nor the population's IDM (they stay the car-following's).
+            driver_idm = (self.prior.current_row(obs), self.prior.driver_log_params(None if c is None else c.detach()).detach())
+        return self.lane_prior(lane_x, c, driver_idm)
 
     def head(self, features: torch.Tensor, obs: torch.Tensor | None = None, c: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         mean, log_std = self.policy(features).unbind(-1)
@@ -486,7 +532,7 @@ def style_errors(style: StylePolicy, vectors: torch.Tensor, obs: torch.Tensor, a
             mean, log_std = style.styled(features, c.expand(len(features), -1), obs)
             error = gaussian_nll(mean, log_std, act) if metric == "nll" else (mean - act) ** 2
             if lane is not None and metric == "nll":
-                log_p = lane_log_probs(style.lane_logits(features, lane.x, c), lane.mask, lane.log_weights)
+                log_p = lane_log_probs(style.lane_logits(features, lane.x, c, obs=obs), lane.mask, lane.log_weights)
                 error = error - log_p.gather(1, lane.labels[:, None])[:, 0]
             totals[row].index_add_(0, codes, error)
     counts = torch.bincount(codes, minlength=n_episodes)

@@ -147,23 +147,46 @@ def lane_incentive_features(lane_x: np.ndarray, obs: np.ndarray) -> np.ndarray:
     column = dict(zip(LANE_INPUT_COLUMNS, lane.T))
     speed = obs[:, 0]
 
-    def braking(v, gap, leader_speed):  # the head's 200-m gap is no neighbour (NaN: no term)
-        return np.minimum(interaction_braking(v, np.where(gap >= GAP_RANGE, np.nan, gap), leader_speed), INCENTIVE_BOUND)
+    def none(gap):  # the head's 200-m gap is no neighbour
+        return np.where(gap >= GAP_RANGE, np.nan, gap)
 
-    own_now = braking(speed, np.where(obs[:, 3] > 0.5, obs[:, 1], GAP_RANGE), speed + obs[:, 2])
+    def braking(v, gap, leader_speed):
+        return np.minimum(interaction_braking(v, none(gap), leader_speed), INCENTIVE_BOUND)
+
+    own = own_lane_gains(lane, speed, none(np.where(obs[:, 3] > 0.5, obs[:, 1], GAP_RANGE)), speed + obs[:, 2], none)
     out = []
-    for side in LANE_SIDES:
+    for side, own_gain in zip(LANE_SIDES, own):
         lead_gap, lag_gap = column[neighbour_gap_column(side, "leader")], column[neighbour_gap_column(side, "follower")]
         lead_speed = speed + column[neighbour_speed_column(side, "leader")]
         lag_speed = speed + column[neighbour_speed_column(side, "follower")]
-        own_gain = own_now - braking(speed, lead_gap, lead_speed)
         # The new follower now follows the new leader across the changer's length and both gaps.
         behind_leader = np.where((lead_gap >= GAP_RANGE) | (lag_gap >= GAP_RANGE), GAP_RANGE, lag_gap + CHANGER_LENGTH + lead_gap)
         follower_gain = np.where(lag_gap >= GAP_RANGE, 0.0,
                                  braking(lag_speed, behind_leader, lead_speed) - braking(lag_speed, lag_gap, speed))
         exists = column[lane_exists_column(side)] > 0.5
-        out += [np.where(exists, own_gain, 0.0), np.where(exists, follower_gain, 0.0)]
+        out += [own_gain, np.where(exists, follower_gain, 0.0)]
     return np.column_stack(out).astype(np.float32)
+
+
+def own_lane_gains(lane_x, speed, gap, leader_speed, none, **idm) -> list:
+    """MOBIL's own-acceleration term per side (left, right; m/s², 0 where the lane does not
+    exist): the interaction braking behind the present leader (``gap`` m, NaN none; at
+    ``leader_speed``) less that behind the side's leader, each at most :data:`INCENTIVE_BOUND`.
+    ``lane_x``: the head's raw neighbour inputs, (n, 10) in :data:`LANE_INPUT_COLUMNS` order;
+    ``none`` maps their gaps to NaN where no neighbour is; ``idm``: the IDM's accel, decel,
+    tau, min_gap (default the rule's, :data:`driverstyle.lane_safety.REFERENCE_IDM`). numpy
+    arrays, or torch tensors for a driver's own IDM."""
+    from driverstyle.lane_safety import interaction_braking
+
+    index = {name: k for k, name in enumerate(LANE_INPUT_COLUMNS)}
+    now = interaction_braking(speed, gap, leader_speed, **idm).clip(max=INCENTIVE_BOUND)
+    gains = []
+    for side in LANE_SIDES:
+        lead_gap = lane_x[:, index[neighbour_gap_column(side, "leader")]]
+        lead_speed = speed + lane_x[:, index[neighbour_speed_column(side, "leader")]]
+        gain = now - interaction_braking(speed, none(lead_gap), lead_speed, **idm).clip(max=INCENTIVE_BOUND)
+        gains.append(gain * (lane_x[:, index[lane_exists_column(side)]] > 0.5))
+    return gains
 
 
 def lane_head_inputs(lane_x: np.ndarray, obs: np.ndarray, *, incentive: bool) -> np.ndarray:

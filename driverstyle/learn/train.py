@@ -175,7 +175,7 @@ class StyleBCTrainer:
         else:  # the joint likelihood: the lane-change head shares θ_target's features
             features = self.net.target.shared(obs)
             mean, log_std = self.net.target.head(features, obs)
-            target_lane = lane_loss(self.net.target.lane_logits(features, lane.x), lane.labels, lane.mask, lane.log_weights)
+            target_lane = lane_loss(self.net.target.lane_logits(features, lane.x, obs=obs), lane.labels, lane.mask, lane.log_weights)
         if self.net.style is None:
             loss = beta_nll(mean, log_std, act, self.config.nll_beta)
             loss = (loss if lane is None else loss + target_lane).mean()
@@ -191,7 +191,7 @@ class StyleBCTrainer:
         else:
             style_features = self.net.style.shared(obs)
             style_mean, style_log_std = self.net.style.styled(style_features, c, obs)
-            style_lane = lane_loss(self.net.style.lane_logits(style_features, lane.x, c), lane.labels, lane.mask, lane.log_weights)
+            style_lane = lane_loss(self.net.style.lane_logits(style_features, lane.x, c, obs=obs), lane.labels, lane.mask, lane.log_weights)
         losses = beta_nll(torch.stack([mean, style_mean]), torch.stack([log_std, style_log_std]), act, self.config.nll_beta)
         if lane is not None:
             losses = losses + torch.stack([target_lane, style_lane])
