@@ -27,11 +27,12 @@ def interaction_braking(speed, gap, leader_speed, *, accel=REFERENCE_IDM["accel"
     otherwise (a driver's own, for its own gain). numpy arrays or torch tensors; a NaN gap beside
     a finite leader speed gives no NaN gradient (the term is taken on a stand-in gap, then dropped)."""
     xp = _array_module(speed)
-    dv = speed - leader_speed
-    s_star = min_gap + xp.maximum(0.0 * dv, speed * tau + speed * dv / (2.0 * (accel * decel) ** 0.5))
-    present = ~xp.isnan(gap) & ~xp.isnan(dv)
+    dynamic = speed * tau + speed * (speed - leader_speed) / (2.0 * (accel * decel) ** 0.5)
+    s_star = min_gap + xp.maximum(dynamic, xp.zeros_like(dynamic))
+    present = ~xp.isnan(gap)
     room = xp.where(present, gap, 1.0).clip(min=1e-3)
-    return xp.where(present, accel * (s_star / room) ** 2, 0.0)
+    with np.errstate(invalid="ignore", divide="ignore"):  # numpy's inf / inf: a NaN, as before
+        return xp.where(present, accel * (s_star / room) ** 2, 0.0)
 
 
 def _array_module(value):

@@ -410,6 +410,31 @@ def test_safe_lane_requests_keep_safe_gaps_and_refuse_short_ones():
     assert REFERENCE_IDM["decel"] > 0 and MAX_BRAKING_IMPOSED == 2.0
     # A right request is judged on the right lane's columns (empty: kept); keep stays keep.
     assert safe_lane_requests(np.array([-1, 0, -1, 0, -1, 0]), cols, speed).tolist() == [-1, 0, -1, 0, -1, 0]
+    # A gap without its neighbour's speed is no room the rule can judge: refused, not waved through.
+    lag_v[5] = np.nan
+    assert safe_lane_requests(np.ones(n, dtype=np.int64), cols, speed).tolist() == [1, 0, 0, 0, 0, 0]
+
+
+def test_interaction_braking_in_numpy_and_torch():
+    """a·(s*/s)² of the rule's IDM by default or of any IDM given; no neighbour (NaN gap) brakes
+    0, a faster leader never less than s0's term; the torch form gives the numpy numbers and, with
+    a missing neighbour among the rows, a finite gradient in the IDM's parameters."""
+    import torch
+
+    from driverstyle.lane_safety import REFERENCE_IDM, interaction_braking
+
+    speed, gap, leader = np.array([25.0, 25.0, 25.0]), np.array([30.0, np.nan, 30.0]), np.array([22.0, 20.0, 40.0])
+    p = REFERENCE_IDM
+    closing = p["min_gap"] + 25.0 * p["tau"] + 25.0 * 3.0 / (2.0 * np.sqrt(p["accel"] * p["decel"]))  # s* 3 m/s faster than the leader
+    # 15 m/s slower than the leader the dynamic part is negative: s* is s0 alone.
+    expected = [p["accel"] * (closing / 30.0) ** 2, 0.0, p["accel"] * (p["min_gap"] / 30.0) ** 2]
+    np.testing.assert_allclose(interaction_braking(speed, gap, leader), expected)
+    accel = torch.tensor(2.5, requires_grad=True)
+    own = dict(decel=torch.tensor(3.0), tau=torch.tensor(0.6), min_gap=torch.tensor(2.0))
+    braking = interaction_braking(*(torch.as_tensor(a) for a in (speed, gap, leader)), accel=accel, **own)
+    np.testing.assert_allclose(braking.detach().numpy(), interaction_braking(speed, gap, leader, accel=2.5, decel=3.0, tau=0.6, min_gap=2.0))
+    braking.sum().backward()
+    assert torch.isfinite(accel.grad) and accel.grad > 0
 
 
 def test_simulate_applies_the_heads_lane_changes_with_no_collision(stylebc, tmp_path):
