@@ -20,22 +20,26 @@ MAX_BRAKING_IMPOSED = 2.0
 
 def interaction_braking(speed, gap, leader_speed, *, accel=REFERENCE_IDM["accel"], decel=REFERENCE_IDM["decel"],
                         tau=REFERENCE_IDM["tau"], min_gap=REFERENCE_IDM["min_gap"]):
-    """The braking (m/s², ≥ 0) an IDM's interaction term asks of a driver at ``speed`` behind a
-    leader at ``leader_speed`` ``gap`` m ahead (NaN gap: none, 0): a·(s*/s)², MOBIL's "imposed"
-    deceleration without the free-road term, which a lane change leaves as it was. The IDM is
-    :data:`REFERENCE_IDM` unless ``accel``, ``decel`` (m/s²), ``tau`` (s) and ``min_gap`` (m) say
-    otherwise (a driver's own, for its own gain). numpy arrays or torch tensors; a NaN gap beside
-    a finite leader speed gives no NaN gradient (the term is taken on a stand-in gap, then dropped)."""
-    xp = _array_module(speed)
+    """The braking (m/s², ≥ 0; NaN for a gap whose leader speed is NaN) an IDM's interaction term
+    asks of a driver at ``speed`` (m/s) behind a leader at ``leader_speed`` (m/s) ``gap`` m ahead
+    (NaN gap: none, 0): a·(s*/s)², MOBIL's "imposed" deceleration without the free-road term, which
+    a lane change leaves as it was. The IDM is :data:`REFERENCE_IDM` unless ``accel``, ``decel``
+    (m/s²), ``tau`` (s) and ``min_gap`` (m) say otherwise (a driver's own, for its own gain). numpy
+    (float64) or torch; a missing neighbour gives no NaN gradient (the term is taken on stand-ins,
+    then dropped)."""
+    xp = array_module(speed)
+    if xp is np:
+        speed, gap, leader_speed = (np.asarray(a, dtype=np.float64) for a in (speed, gap, leader_speed))
+    present = ~xp.isnan(gap)
+    leader_speed = xp.where(present, leader_speed, speed)
     dynamic = speed * tau + speed * (speed - leader_speed) / (2.0 * (accel * decel) ** 0.5)
     s_star = min_gap + xp.maximum(dynamic, xp.zeros_like(dynamic))
-    present = ~xp.isnan(gap)
     room = xp.where(present, gap, 1.0).clip(min=1e-3)
     with np.errstate(invalid="ignore", divide="ignore"):  # numpy's inf / inf: a NaN, as before
         return xp.where(present, accel * (s_star / room) ** 2, 0.0)
 
 
-def _array_module(value):
+def array_module(value):
     """torch for a tensor, numpy otherwise (torch imported only when it already is)."""
     import sys
 

@@ -289,8 +289,8 @@ def test_bc_and_the_physics_informed_policy_learn_the_head_too(recording, algo, 
         n = len(IDM_PRIOR_INIT)
         np.testing.assert_array_equal(tuned.style_vectors[:, n:], model.style_vectors[:, n:])
         assert not np.array_equal(tuned.style_vectors[:, :n], model.style_vectors[:, :n])
-        # The head's own weights are left as they were (its probabilities follow the tuned IDM,
-        # which weighs a driver's own gain).
+        # The head's own weights are left as they were (its probabilities may still move: the
+        # MLP reads c's tuned IDM entries, and with lane_own_gain "driver" so does the prior).
         for name, value in model.net.state_dict().items():
             if ".lane" in name or name.startswith("lane_"):
                 torch.testing.assert_close(tuned.net.state_dict()[name], value, rtol=0, atol=0, msg=name)
@@ -418,7 +418,8 @@ def test_safe_lane_requests_keep_safe_gaps_and_refuse_short_ones():
 def test_interaction_braking_in_numpy_and_torch():
     """a·(s*/s)² of the rule's IDM by default or of any IDM given; no neighbour (NaN gap) brakes
     0, a faster leader never less than s0's term; the torch form gives the numpy numbers and, with
-    a missing neighbour among the rows, a finite gradient in the IDM's parameters."""
+    a missing neighbour (NaN gap and speed) among the rows, finite gradients in all four IDM
+    parameters."""
     import torch
 
     from driverstyle.lane_safety import REFERENCE_IDM, interaction_braking
@@ -429,12 +430,13 @@ def test_interaction_braking_in_numpy_and_torch():
     # 15 m/s slower than the leader the dynamic part is negative: s* is s0 alone.
     expected = [p["accel"] * (closing / 30.0) ** 2, 0.0, p["accel"] * (p["min_gap"] / 30.0) ** 2]
     np.testing.assert_allclose(interaction_braking(speed, gap, leader), expected)
-    accel = torch.tensor(2.5, requires_grad=True)
-    own = dict(decel=torch.tensor(3.0), tau=torch.tensor(0.6), min_gap=torch.tensor(2.0))
-    braking = interaction_braking(*(torch.as_tensor(a) for a in (speed, gap, leader)), accel=accel, **own)
+    own = {name: torch.tensor(value, dtype=torch.float64, requires_grad=True) for name, value in dict(accel=2.5, decel=3.0, tau=0.6, min_gap=2.0).items()}
+    # The table's "no neighbour" is a NaN gap and a NaN speed.
+    nan_leader = np.where(np.isnan(gap), np.nan, leader)
+    braking = interaction_braking(*(torch.as_tensor(a) for a in (speed, gap, nan_leader)), **own)
     np.testing.assert_allclose(braking.detach().numpy(), interaction_braking(speed, gap, leader, accel=2.5, decel=3.0, tau=0.6, min_gap=2.0))
     braking.sum().backward()
-    assert torch.isfinite(accel.grad) and accel.grad > 0
+    assert all(torch.isfinite(v.grad) for v in own.values()) and own["accel"].grad > 0 and own["tau"].grad > 0
 
 
 def test_simulate_applies_the_heads_lane_changes_with_no_collision(stylebc, tmp_path):
@@ -659,10 +661,13 @@ def test_the_mobil_prior_weighs_a_drivers_own_gain_by_its_own_idm(recording, tmp
         net.style.lane_own_gain = "reference"
         assert torch.equal(net.style.lane_prior_logits(lane_x, longer, obs=x), net.style.lane_prior_logits(lane_x, c, obs=x))
         net.style.lane_own_gain = "driver"
-    c = c[:64].clone().requires_grad_(True)
-    net.zero_grad(set_to_none=True)
-    net.style.lane_logits(net.style.shared(x[:64]), lane_x[:64], c, obs=x[:64]).sum().backward()
-    assert torch.all(c.grad[:, :len(IDM_PRIOR_INIT)] == 0) and net.style.prior.log_params.grad is None
+    for logits in (lambda c: net.style.lane_logits(net.style.shared(x[:64]), lane_x[:64], c, obs=x[:64]),
+                   lambda c: net.style.lane_prior_logits(lane_x[:64], c, obs=x[:64])):
+        moved_c = c[:64].clone().requires_grad_(True)
+        net.zero_grad(set_to_none=True)
+        logits(moved_c).sum().backward()
+        assert torch.all(moved_c.grad[:, :len(IDM_PRIOR_INIT)] == 0) and moved_c.grad[:, len(IDM_PRIOR_INIT):].abs().sum() > 0
+        assert net.style.prior.log_params.grad is None
     save(model, tmp_path / "m.pt")
     payload = torch.load(tmp_path / "m.pt", weights_only=True)
     del payload["config"]["lane_own_gain"]
@@ -670,13 +675,16 @@ def test_the_mobil_prior_weighs_a_drivers_own_gain_by_its_own_idm(recording, tmp
     assert load(tmp_path / "old.pt").config.lane_own_gain == "reference" and load(tmp_path / "m.pt").config.lane_own_gain == "driver"
     with pytest.raises(DriverstyleError, match="lane_own_gain='own'"):
         TrainConfig(lane_own_gain="own")
+    with pytest.raises(DriverstyleError, match="lane_own_gain='driver' with prior='none'"):
+        TrainConfig(lane_own_gain="driver", prior="none")
 
 
 def test_the_mobil_prior_learns_each_drivers_lane_change_parameters_and_keeps_them_in_the_model_file(recording, tmp_path):
     """Trained with lane_prior "mobil": the head's logits are the prior's plus the MLP within
-    ±lane_residual_bound; the aggressive driver's changes are expected far more often than the
-    keep_speed driver's, who never changes lanes; the model file gives back the same
-    probabilities, and a file written before the prior loads as the MLP alone."""
+    ±lane_residual_bound; the keep_speed driver, who never changes lanes, gets a higher threshold
+    than the aggressive one (with the rule's IDM for the own gain, the default), whose changes the
+    head expects far more often; the model file gives back the same probabilities, and a file
+    written before the prior loads as the MLP alone."""
     import torch
 
     model = train(recording, config=default_config(recording, **SMALL, lane_prior="mobil"), progress=False)
@@ -689,7 +697,10 @@ def test_the_mobil_prior_learns_each_drivers_lane_change_parameters_and_keeps_th
         lane_x = net.lane_x(lanes, features)
         c = net.style_table(torch.as_tensor(index))
         residual = net.style.lane_logits(net.style.shared(x), lane_x, c, obs=x) - net.style.lane_prior_logits(lane_x, c, obs=x)
+        _, threshold, _ = net.style.lane_prior.driver_params(net.style_table.weight)
     assert residual.abs().max() <= model.config.lane_residual_bound + 1e-5
+    aggressive, keep = (model.lookup([d])[0] for d in sorted(recording["driver_id"].unique()))
+    assert threshold[keep] > threshold[aggressive]
     probs = model.lane_change_probs(features, lanes, index)
     style = recording["style"].to_numpy()
     assert (1 - probs[style == "aggressive", 0]).sum() > 3 * (1 - probs[style == "keep_speed", 0]).sum()

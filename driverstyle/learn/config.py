@@ -39,8 +39,8 @@ LANE_STYLE_DIM: int = 3
 #: residual: ``networks.MobilPrior``).
 LANE_PRIORS: tuple[str, ...] = ("none", "mobil")
 #: Whose IDM weighs a driver's own gain in the "mobil" prior: "driver" (its own, the idm
-#: prior's parameters of that driver; the rule's where the policy has no idm prior) or
-#: "reference" (the rule's, :data:`driverstyle.lane_safety.REFERENCE_IDM`, as the incentive inputs).
+#: prior's parameters of that driver: needs prior "idm" and lane_prior "mobil") or "reference"
+#: (the rule's, :data:`driverstyle.lane_safety.REFERENCE_IDM`, as the incentive inputs).
 LANE_OWN_GAINS: tuple[str, ...] = ("driver", "reference")
 
 
@@ -221,6 +221,9 @@ class TrainConfig:
             bad.append(f"lane_residual_bound={self.lane_residual_bound!r} (logits, must be positive)")
         if self.lane_own_gain not in LANE_OWN_GAINS:
             bad.append(f"lane_own_gain={self.lane_own_gain!r} (choose {' or '.join(LANE_OWN_GAINS)})")
+        elif self.lane_own_gain == "driver" and (self.prior != "idm" or self.lane_prior != "mobil"):
+            bad.append(f"lane_own_gain='driver' with prior={self.prior!r} and lane_prior={self.lane_prior!r} (the driver's IDM is the idm "
+                       "prior's and only the mobil lane prior weighs it: use prior 'idm' and lane_prior 'mobil', or lane_own_gain 'reference')")
         if not isinstance(self.lane_safety, bool):
             bad.append(f"lane_safety={self.lane_safety!r} (choose True or False)")
         if not self.log_std_min < self.log_std_max:

@@ -178,7 +178,7 @@ class MobilPrior(nn.Module):
 
 
 #: m: a gap read back from the normalised inputs this close to GAP_RANGE is the head's "none"
-#: (float32's round trip moves 200 m by a few mm; no real gap lies within it).
+#: (float32's round trip moves 200 m by about 1e-5 m; no real gap lies within it).
 _NONE_TOLERANCE = 0.01
 
 

@@ -170,22 +170,24 @@ def lane_incentive_features(lane_x: np.ndarray, obs: np.ndarray) -> np.ndarray:
 
 def own_lane_gains(lane_x, speed, gap, leader_speed, none, **idm) -> list:
     """MOBIL's own-acceleration term per side (left, right; m/s², 0 where the lane does not
-    exist): the interaction braking behind the present leader (``gap`` m, NaN none; at
-    ``leader_speed``) less that behind the side's leader, each at most :data:`INCENTIVE_BOUND`.
+    exist) of a driver at ``speed`` (m/s): the interaction braking behind the present leader
+    (``gap`` m, NaN none; at ``leader_speed`` m/s) less that behind the side's leader, each at
+    most :data:`INCENTIVE_BOUND`.
     ``lane_x``: the head's raw neighbour inputs, (n, 10) in :data:`LANE_INPUT_COLUMNS` order;
     ``none`` maps their gaps to NaN where no neighbour is; ``idm``: the IDM's accel, decel,
     tau, min_gap (default the rule's, :data:`driverstyle.lane_safety.REFERENCE_IDM`). numpy
     arrays, or torch tensors for a driver's own IDM."""
-    from driverstyle.lane_safety import interaction_braking
+    from driverstyle.lane_safety import array_module, interaction_braking
 
+    xp = array_module(speed)
     index = {name: k for k, name in enumerate(LANE_INPUT_COLUMNS)}
     now = interaction_braking(speed, gap, leader_speed, **idm).clip(max=INCENTIVE_BOUND)
     gains = []
     for side in LANE_SIDES:
-        lead_gap = lane_x[:, index[neighbour_gap_column(side, "leader")]]
-        lead_speed = speed + lane_x[:, index[neighbour_speed_column(side, "leader")]]
+        lead_gap = lane_x[..., index[neighbour_gap_column(side, "leader")]]
+        lead_speed = speed + lane_x[..., index[neighbour_speed_column(side, "leader")]]
         gain = now - interaction_braking(speed, none(lead_gap), lead_speed, **idm).clip(max=INCENTIVE_BOUND)
-        gains.append(gain * (lane_x[:, index[lane_exists_column(side)]] > 0.5))
+        gains.append(xp.where(lane_x[..., index[lane_exists_column(side)]] > 0.5, gain, 0.0))
     return gains
 
 
