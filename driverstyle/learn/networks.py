@@ -17,6 +17,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from driverstyle.lane_safety import array_module
 from driverstyle.learn.config import IDM_PRIOR_INIT, LANE_STYLE_DIM, TrainConfig
 from driverstyle.learn.observation import LANE_CLASSES, LANE_INCENTIVE_NAMES, LANE_INPUT_COLUMNS, lane_head_inputs, own_lane_gains
 from driverstyle.types import GAP_RANGE, DriverstyleError
@@ -148,7 +149,7 @@ class MobilPrior(nn.Module):
         """(politeness, threshold m/s², right bias m/s²): scalars for the population, (n,) for ``c``."""
         logit_p, log_th, bias = self.logit_politeness, self.log_threshold, self.right_bias
         if c is not None and self.per_driver:
-            move = bounded(c[..., self.offset:self.offset + 3], MOBIL_PRIOR_BOUND)
+            move = bounded(c[..., self.offset:self.offset + LANE_STYLE_DIM], MOBIL_PRIOR_BOUND)
             logit_p, log_th, bias = logit_p + move[..., 0], log_th + move[..., 1], bias + move[..., 2]
         return torch.sigmoid(logit_p), torch.exp(log_th), bias
 
@@ -199,8 +200,7 @@ def driver_own_gains(lane_raw: torch.Tensor, row: torch.Tensor, log_params: torc
 
 def bounded(residual, bound):
     """``bound``·tanh(residual / bound): about ``residual`` when small, never beyond ±``bound``."""
-    xp = torch if isinstance(residual, torch.Tensor) else np
-    return bound * xp.tanh(residual / bound)
+    return bound * array_module(residual).tanh(residual / bound)
 
 
 class _GaussianPolicy(nn.Module):
@@ -263,7 +263,7 @@ class _GaussianPolicy(nn.Module):
     def lane_prior_logits(self, lane_x: torch.Tensor, c: torch.Tensor | None = None, *, obs: torch.Tensor) -> torch.Tensor:
         """The mobil prior's part of :meth:`lane_logits` (same arguments but the features)."""
         driver_idm = None
-        if self.lane_own_gain == "driver" and self.prior is not None:
+        if self.lane_own_gain == "driver":  # TrainConfig asks the idm prior for it
             # The driver's own IDM weighs its own gain. Detached: the head moves neither c's IDM
             # entries nor the population's IDM (they stay the car-following's).
             driver_idm = (self.prior.current_row(obs), self.prior.driver_log_params(None if c is None else c.detach()).detach())

@@ -99,6 +99,11 @@ def lane_features_from_arrays(neighbours: np.ndarray) -> np.ndarray:
     return out.astype(np.float32)
 
 
+def no_neighbour(gap: np.ndarray) -> np.ndarray:
+    """``gap`` (m) with the head's "no neighbour" (a gap of GAP_RANGE or more) as NaN."""
+    return np.where(gap >= GAP_RANGE, np.nan, gap)
+
+
 def safe_lane_sides(lane_raw: np.ndarray, speed: np.ndarray) -> np.ndarray:
     """bool ``(n, 2)``, left then right: whether a change to that side passes MOBIL's safety
     criterion (:func:`driverstyle.lane_safety.safe_sides`, the rule every adapter applies to a
@@ -111,7 +116,7 @@ def safe_lane_sides(lane_raw: np.ndarray, speed: np.ndarray) -> np.ndarray:
     for k, name in enumerate(LANE_INPUT_COLUMNS):
         values = raw[:, k]
         if name.endswith("_gap"):
-            values = np.where(values >= GAP_RANGE, np.nan, values)  # the head's "none"
+            values = no_neighbour(values)
         columns[name] = values
     for side in LANE_SIDES:  # a neighbour's speed is NaN where it is absent
         for role in NEIGHBOUR_ROLES:
@@ -147,13 +152,10 @@ def lane_incentive_features(lane_x: np.ndarray, obs: np.ndarray) -> np.ndarray:
     column = dict(zip(LANE_INPUT_COLUMNS, lane.T))
     speed = obs[:, 0]
 
-    def none(gap):  # the head's 200-m gap is no neighbour
-        return np.where(gap >= GAP_RANGE, np.nan, gap)
-
     def braking(v, gap, leader_speed):
-        return np.minimum(interaction_braking(v, none(gap), leader_speed), INCENTIVE_BOUND)
+        return np.minimum(interaction_braking(v, no_neighbour(gap), leader_speed), INCENTIVE_BOUND)
 
-    own = own_lane_gains(lane, speed, none(np.where(obs[:, 3] > 0.5, obs[:, 1], GAP_RANGE)), speed + obs[:, 2], none)
+    own = own_lane_gains(lane, speed, no_neighbour(np.where(obs[:, 3] > 0.5, obs[:, 1], GAP_RANGE)), speed + obs[:, 2], no_neighbour)
     out = []
     for side, own_gain in zip(LANE_SIDES, own):
         lead_gap, lag_gap = column[neighbour_gap_column(side, "leader")], column[neighbour_gap_column(side, "follower")]
