@@ -47,6 +47,9 @@ class PolicyController:
         self._lane_seen: np.ndarray | None = None
         self._t_seen = -np.inf
         self._changed_at: np.ndarray | None = None
+        # Each vehicle's last lane-change decision (−inf: none yet), for a head that decides
+        # every TrainConfig.lane_decision_interval s, at the vehicle's own phase from its first step.
+        self._decided_at: np.ndarray | None = None
         # The expected number of learned lane-change requests so far, summed over the vehicles
         # and steps (each step's left and right probabilities where the safety rule passes the
         # side and the simulator takes a request, FollowerState.lane_change_ready): the count's
@@ -93,14 +96,17 @@ class PolicyController:
         lane = np.asarray(state.lane)
         if self._lane_seen is None or len(lane) != len(self._lane_seen):
             self._changed_at = np.full(len(lane), -np.inf)
+            self._decided_at = np.full(len(lane), -np.inf)
         else:
             # The change started at the step before the one that shows the new lane (the table's
             # lane_change row, from which training counts the rest).
             self._changed_at[lane != self._lane_seen] = self._t_seen
         self._lane_seen, self._t_seen = lane.copy(), state.t
+        since_decision = state.t - self._decided_at
         with one_thread():
             probs = self.model.lane_change_probs(self._features, lanes, self.driver_index if self.model.uses_styles else None,
-                                                 since_change=state.t - self._changed_at)
+                                                 since_change=state.t - self._changed_at, since_decision=since_decision)
+        self._decided_at[self.model.lane_decision_due(since_decision)] = state.t
         expected = probs[:, 1] + probs[:, 2]
         if not self.model.config.lane_safety:  # a head trained without the rule: its refused draws count nothing
             safe = safe_sides(state.neighbours, state.speed)

@@ -314,8 +314,10 @@ def learned_lane_changes(model, sim, tracked, state, rows: np.ndarray, features:
     from, and the neighbours on both sides (:meth:`NetworkSim.neighbours`), in the same scaled
     world (gaps and relative speeds × ``k``, the speed-limit transfer). The draw
     (:meth:`StyleBCModel.decide_lane_changes`) is one per step, at the model's dt, as the head's
-    probabilities are per step, among the sides MOBIL's safety criterion leaves open in real
-    units (the head's ``rule_inputs``), so that a drawn change is one the check after it passes.
+    probabilities are per step (with the model's ``lane_decision_interval``, a decision per
+    vehicle every interval at its own phase from its first controlled step), among the sides
+    MOBIL's safety criterion leaves open in real units (the head's ``rule_inputs``), so that a
+    drawn change is one the check after it passes.
     A decision is asked of SUMO only where that criterion holds
     (:func:`~driverstyle.lane_safety.safe_lane_requests`); SUMO executes it where it causes no
     immediate collision (:data:`~driverstyle.sim.sumo.LANE_CHANGE_MODE_LEARNED`), and keeps the
@@ -336,12 +338,14 @@ def learned_lane_changes(model, sim, tracked, state, rows: np.ndarray, features:
     real = np.column_stack([columns[c] for c in LANE_INPUT_COLUMNS])
     is_flag = np.array([c in flags for c in LANE_INPUT_COLUMNS])
     lanes = lane_features_from_arrays(np.where(is_flag, real, real * np.reshape(k, (-1, 1))))  # gaps and speeds × k, flags as they are
+    since_decision = sim.time - tracked.decided_at[rows]
     with one_thread():
         # The head draws among the sides the safety rule leaves open in real units (the unscaled
         # gaps and speeds), those the check below passes, while its probabilities see the scaled world.
         decisions = model.decide_lane_changes(features, lanes, tracked.driver[rows] if model.uses_styles else None, rng=rng,
-                                              since_change=sim.time - tracked.changed_at[rows],
+                                              since_change=sim.time - tracked.changed_at[rows], since_decision=since_decision,
                                               rule_inputs=(lane_features_from_arrays(real), state.speed[rows]))
+    tracked.decided_at[rows[model.lane_decision_due(since_decision)]] = sim.time
     # Safety in real units: a decision the experts' criterion refuses is not asked for.
     decisions = safe_lane_requests(decisions, columns, state.speed[rows])
     sim.request_lane_changes(ids, decisions)
@@ -496,6 +500,7 @@ class _Tracked:
         self.last_lane = np.zeros(0, dtype=np.int64)  # lane index and edge at the last control step (−1: none)
         self.last_edge = np.zeros(0, dtype=np.int64)
         self.changed_at = np.zeros(0)  # s, simulation time of the last lane change seen (−inf: none)
+        self.decided_at = np.zeros(0)  # s, simulation time of the last learned lane-change decision (−inf: none)
         self.has_prev = np.zeros(0, dtype=bool)
         self.segment = np.zeros(0, dtype=np.int64)
 
@@ -521,13 +526,15 @@ class _Tracked:
         self.last_lane = grow(self.last_lane, -1)
         self.last_edge = grow(self.last_edge, -1)
         self.changed_at = grow(self.changed_at, -np.inf)
+        self.decided_at = grow(self.decided_at, -np.inf)
         self.hist = {k: grow(v, 0.0) for k, v in self.hist.items()}
         self.prev = {k: grow(v, np.nan) for k, v in self.prev.items()}
 
     def keep(self, mask: np.ndarray) -> None:
         self.ids = list(compress(self.ids, mask))
         for name in ("learned", "driver", "min_gap", "speed_factor", "decel", "accel", "last_speed", "record", "fresh", "commanded", "key",
-                     "has_prev", "segment", "prev_lane", "vclass", "last_lane", "last_edge", "changed_at"):
+                     "has_prev", "segment", "prev_lane", "vclass", "last_lane", "last_edge", "changed_at",
+                     "decided_at"):
             setattr(self, name, getattr(self, name)[mask])
         self.hist = {k: v[mask] for k, v in self.hist.items()}
         self.prev = {k: v[mask] for k, v in self.prev.items()}

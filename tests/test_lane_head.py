@@ -148,6 +148,63 @@ def test_the_head_rests_after_a_lane_change(recording, stylebc):
     assert not (intervals[5.0] < 5.0).any()
 
 
+def test_decisions_due_once_per_interval_with_the_per_step_probabilities_scaled_by_hand():
+    """TrainConfig.lane_decision_interval: a vehicle decides where interval s have passed since
+    its last decision (none yet: due), with the per-step change probabilities × interval / dt,
+    their sum capped at 1 (the per-step table of a driver who decides once per interval)."""
+    from driverstyle.learn.observation import decision_due, per_decision_probs
+
+    since = np.array([np.inf, 0.5, 1.0 - 1e-9, 1.0, 1.4])
+    assert decision_due(since, 1.0).tolist() == [True, False, True, True, True]
+    assert decision_due(since, None).tolist() == [True] * 5
+    probs = np.array([[0.9, 0.05, 0.05], [0.9, 0.1, 0.0], [0.97, 0.01, 0.02], [0.5, 0.3, 0.2]])
+    out = per_decision_probs(probs, np.array([True, False, True, True]), 10.0)
+    np.testing.assert_allclose(out, [[0.0, 0.5, 0.5], [1.0, 0.0, 0.0], [0.7, 0.1, 0.2], [0.0, 0.6, 0.4]])
+    np.testing.assert_allclose(per_decision_probs(probs, np.ones(4, dtype=bool), 1.0), probs)
+
+
+def test_a_head_with_a_decision_interval_decides_once_per_interval(recording, stylebc, tmp_path):
+    """The interval changes no training (the same seed: the same head) and no score of a table;
+    with decision times the head offers nothing between two decisions and interval / dt times
+    the per-step probabilities at one; the model file keeps it, and drive's controller decides
+    once per interval per vehicle: every learned change starts on the ego's 1-s grid."""
+    from driverstyle.drive import drive
+
+    model = train(recording, config=TrainConfig(**SMALL, lane_decision_interval=1.0), progress=False)
+    assert model.config.lane_decision_interval == 1.0 and stylebc.config.lane_decision_interval is None
+    features, lanes = _inputs(recording)
+    index = model.lookup(recording["driver_id"])
+    per_step = stylebc.lane_change_probs(features, lanes, index)
+    np.testing.assert_array_equal(model.lane_change_probs(features, lanes, index), per_step)
+    due = model.lane_change_probs(features, lanes, index, since_decision=np.full(len(lanes), np.inf))
+    steps = round(1.0 / model.dt)
+    np.testing.assert_allclose(due[:, 1:], np.minimum(per_step[:, 1:] * steps, 1.0), rtol=1e-12)
+    assert (due[:, 1:] > per_step[:, 1:]).any()
+    between = model.lane_change_probs(features, lanes, index, since_decision=np.full(len(lanes), 0.5))
+    assert (between[:, 1:] == 0).all() and (between[:, 0] == 1.0).all()
+    # The per-step head ignores the decision times.
+    np.testing.assert_array_equal(stylebc.lane_change_probs(features, lanes, index, since_decision=np.full(len(lanes), 0.5)), per_step)
+
+    path = tmp_path / "interval.pt"
+    save(model, path)
+    assert load(path).config.lane_decision_interval == 1.0
+    # A file written before the interval decided once per step, whatever the default.
+    import torch
+
+    payload = torch.load(path, weights_only=True)
+    del payload["config"]["lane_decision_interval"]
+    torch.save(payload, path)
+    assert load(path).config.lane_decision_interval is None
+
+    aggressive = next(d for d in model.driver_ids if d.startswith("aggressive"))
+    result = drive(model, driver=aggressive, scenario="lane_changing", episodes=3, duration=40.0, seed=1000, progress=False)
+    table = result.table
+    starts = table.loc[table["lane_change"].fillna(0).to_numpy() != 0, "t"].to_numpy(dtype=float)
+    assert len(starts) >= 2, "the learned driver must change lanes for this test to mean anything"
+    # drive's ego is controlled from t 0: its decisions fall on whole seconds.
+    np.testing.assert_allclose(starts, np.round(starts), atol=1e-6)
+
+
 def test_decisions_are_seeded_draws_of_the_probabilities(recording, stylebc):
     features, lanes = _inputs(recording)
     index = stylebc.lookup(recording["driver_id"])
@@ -460,7 +517,36 @@ def test_simulate_applies_the_heads_lane_changes_with_no_collision(stylebc, tmp_
     assert on["collisions"] == 0 and on["teleports"] == 0
 
 
+def test_simulate_decides_once_per_interval_per_vehicle(stylebc, tmp_path, monkeypatch):
+    """simulate with a head that decides every lane_decision_interval s: each learned vehicle's
+    decision falls exactly one interval after its last (its first at its first controlled step),
+    whatever vehicles come and go, and the drivers still change lanes without a collision."""
+    from driverstyle.sim.network import build_highway
+    from driverstyle.simulate import assignment_from_flags, simulate
+
+    model = replace(stylebc, config=replace(stylebc.config, lane_decision_interval=1.0))
+    seen = []
+    decide = type(model).decide_lane_changes
+
+    def recording_decide(self, *args, since_decision=None, **kwargs):
+        seen.append(np.array(since_decision, dtype=float))
+        return decide(self, *args, since_decision=since_decision, **kwargs)
+
+    monkeypatch.setattr(type(model), "decide_lane_changes", recording_decide)
+    cfg = build_highway(tmp_path / "hw", vehicles=90, length=3000.0, lanes=3, speed=30.0, duration=60.0, seed=0)
+    run = simulate(cfg, model, tmp_path / "run", assignment=assignment_from_flags(share=1.0), record="none", progress=False)
+    since = np.concatenate(seen)
+    finite = since[np.isfinite(since)]
+    assert np.isinf(since).any() and len(finite) > 10 * np.isinf(since).sum()
+    # Between two decisions less than 1 s passes; at one, exactly 1 s (on the 0.1-s grid).
+    due = finite[finite >= 1.0 - 1e-6]
+    assert len(due) and np.allclose(due, 1.0, atol=1e-6) and (finite > 0).all()
+    assert sum(r["changes"] for r in run["lane_changes_by_style"].values()) >= 1 and run["collisions"] == 0
+
+
 @pytest.mark.parametrize("field, value", [("lane_rest", -1.0), ("lane_rest", True), ("lane_rest", 61.0), ("lane_safety", "yes"), ("lane_incentive", 1),
+                                         ("lane_decision_interval", -0.5), ("lane_decision_interval", True), ("lane_decision_interval", 11.0),
+                                         ("lane_decision_interval", float("nan")),
                                          ("lane_class_power", 3.0), ("lane_weight_decay", -0.1), ("lane_weight_decay", True),
                                          ("lane_weight_decay", float("nan")), ("lane_prior", "idm"), ("lane_residual_bound", 0.0),
                                          ("lane_residual_bound", float("nan"))])

@@ -120,6 +120,16 @@ class TrainConfig:
     # Without it the head, which sees no lane-change history, turns straight back (measured:
     # a quarter of its changes within 0.2 s of the one before; the experts' shortest 2 s).
     lane_rest: float | None = None
+    # s between two lane-change decisions of one driver at run time (None: one per step of the
+    # table). The head learns per-step probabilities as without it; a controller then draws one
+    # decision per vehicle every interval, at the vehicle's own phase (from its first controlled
+    # step), with the per-step change probabilities × interval / dt
+    # (observation.per_decision_probs). That is the per-step table of a driver who decides once
+    # per interval at a phase the table does not show. A memoryless per-step draw waits at a
+    # lasting opening as long as at a brief one: where a driver decides within a second of a
+    # clear incentive, a per-step hazard of ~0.1 leaves a third of the openings still waiting
+    # after 1 s, and takes the change later and at other gaps than the driver did.
+    lane_decision_interval: float | None = None
     # The head's MOBIL inputs (observation.lane_incentive_features): per side the change's gain
     # in the driver's own and its new follower's acceleration, by the safety rule's IDM, beside
     # the raw gaps and speeds, so that a driver's politeness and threshold (how much of the new
@@ -211,6 +221,10 @@ class TrainConfig:
         if self.lane_rest is not None and (isinstance(self.lane_rest, bool) or not isinstance(self.lane_rest, (int, float))
                                            or not 0.0 <= self.lane_rest <= 60.0):
             bad.append(f"lane_rest={self.lane_rest!r} (None, or seconds in [0, 60])")
+        if self.lane_decision_interval is not None and (isinstance(self.lane_decision_interval, bool)
+                                                        or not isinstance(self.lane_decision_interval, (int, float))
+                                                        or not 0.0 <= self.lane_decision_interval <= 10.0):
+            bad.append(f"lane_decision_interval={self.lane_decision_interval!r} (None, or seconds in [0, 10])")
         if not isinstance(self.lane_incentive, bool):
             bad.append(f"lane_incentive={self.lane_incentive!r} (choose True or False)")
         if isinstance(self.lane_weight_decay, bool) or not isinstance(self.lane_weight_decay, (int, float)) or not 0.0 <= self.lane_weight_decay <= 10.0:

@@ -25,7 +25,7 @@ from driverstyle.learn.networks import (  # noqa: F401 - re-exported
 )
 from driverstyle.learn.observation import (
     FEATURE_NAMES, LANE_CLASSES, LANE_INPUT_COLUMNS, draw_lane_changes, episode_codes, features_from_table, lane_features_from_table, lane_labels_from_table,
-    open_lane_sides, since_lane_change,
+    decision_due, open_lane_sides, per_decision_probs, since_lane_change,
 )
 from driverstyle.types import DriverstyleError, UnknownDriverError
 
@@ -164,7 +164,8 @@ class StyleBCModel:
         return self.net.has_lane_head
 
     def lane_change_probs(self, features: np.ndarray, lane_features: np.ndarray, driver_index: np.ndarray | int | None = None, *,
-                          since_change: np.ndarray | None = None, rule_inputs: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+                          since_change: np.ndarray | None = None, since_decision: np.ndarray | None = None,
+                          rule_inputs: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
         """Probabilities (float64, (n, 3)) of keep / left / right (:data:`LANE_CLASSES`) at this
         step, one row per vehicle: ``features`` as for :meth:`act`, ``lane_features`` the
         :func:`~driverstyle.learn.observation.lane_features_from_arrays` of the same vehicles.
@@ -172,7 +173,11 @@ class StyleBCModel:
         probabilities at the table's time step :attr:`dt`. A side whose lane does not exist has
         probability 0, and so has one the config's rules close: MOBIL's safety criterion
         (``lane_safety``) and, given ``since_change`` (s since each vehicle's last lane change;
-        inf: none), the rest after a change (``lane_rest``). ``rule_inputs`` (lane features as
+        inf: none), the rest after a change (``lane_rest``). With the config's
+        ``lane_decision_interval`` and ``since_decision`` (s since each vehicle's last decision;
+        inf: none yet), they are a decision's where one is due (:meth:`lane_decision_due`; the
+        controller then sets the vehicle's decision time) and keep between two
+        (:func:`~driverstyle.learn.observation.per_decision_probs`). ``rule_inputs`` (lane features as
         ``lane_features``, and speeds, m/s): what the safety rule judges instead of the head's own
         inputs, where the two differ (``simulate``'s speed-limit transfer: the head sees the
         scaled world, the rule the real one, as the adapter's check after it does, so that the
@@ -199,18 +204,30 @@ class StyleBCModel:
                 c = net.style_table(rows)
                 style = lane_log_probs(net.style.lane_logits(net.style.shared(x), lane_x, c, obs=x), mask, net.lane_log_weights).exp()
                 probs = probs + torch.as_tensor(weights, dtype=probs.dtype)[:, None] * (style - probs)
-        return probs.numpy().astype(np.float64)
+        probs = probs.numpy().astype(np.float64)
+        if since_decision is not None and self.config.lane_decision_interval:
+            steps = max(1.0, self.config.lane_decision_interval / self.dt)
+            probs = per_decision_probs(probs, self.lane_decision_due(since_decision), steps)
+        return probs
+
+    def lane_decision_due(self, since_decision: np.ndarray) -> np.ndarray:
+        """bool per vehicle: whether it decides on its lane at this step, ``since_decision`` s
+        after its last decision (inf: none yet); every step without a ``lane_decision_interval``
+        (:func:`~driverstyle.learn.observation.decision_due`)."""
+        return decision_due(np.atleast_1d(np.asarray(since_decision, dtype=np.float64)), self.config.lane_decision_interval)
 
     def decide_lane_changes(self, features: np.ndarray, lane_features: np.ndarray, driver_index: np.ndarray | int | None = None, *,
                             rng: np.random.Generator, since_change: np.ndarray | None = None,
+                            since_decision: np.ndarray | None = None,
                             rule_inputs: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
         """One lane-change decision per vehicle for this step: −1 right, 0 keep, +1 left (int64),
         drawn from :meth:`lane_change_probs` with ``rng`` (seeded by the caller). A draw, not the
         argmax: a lane change is a rare event of a few per cent per step at most, so the argmax
         would nearly always keep the lane, while the draw reproduces the learned rate per step
-        (call it once per :attr:`dt` of simulated time); ``since_change`` and ``rule_inputs`` as there."""
+        (call it once per :attr:`dt` of simulated time); ``since_change``, ``since_decision`` and
+        ``rule_inputs`` as there."""
         return draw_lane_changes(self.lane_change_probs(features, lane_features, driver_index, since_change=since_change,
-                                                        rule_inputs=rule_inputs), rng)
+                                                        since_decision=since_decision, rule_inputs=rule_inputs), rng)
 
     def _open_sides(self, lane_raw: np.ndarray, obs: np.ndarray, since_change: np.ndarray | None,
                     rule_inputs: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray | None:

@@ -103,6 +103,8 @@ def _model_from_payload(payload: dict) -> StyleBCModel:
     config_values.setdefault("lane_prior", "none")
     # A mobil prior written before the driver's own IDM weighed its own gain used the rule's.
     config_values.setdefault("lane_own_gain", "reference")
+    # A head written before the decision interval decided once per step.
+    config_values.setdefault("lane_decision_interval", None)
     # Hyper-parameters added since the file was written take their defaults; a different
     # architecture shows up below, as weights that do not fit.
     config = TrainConfig.from_dict({f.name: config_values[f.name] for f in fields(TrainConfig) if f.name in config_values})

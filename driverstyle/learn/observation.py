@@ -77,6 +77,19 @@ def draw_lane_changes(probs: np.ndarray, rng: np.random.Generator) -> np.ndarray
     return np.asarray(LANE_CLASSES, dtype=np.int64)[choice]
 
 
+def per_decision_probs(probs: np.ndarray, due: np.ndarray, steps: float) -> np.ndarray:
+    """Per-step probabilities ``probs`` (n × 3 over :data:`LANE_CLASSES`) as those of one
+    decision every ``steps`` steps (TrainConfig.lane_decision_interval over the table's dt), on
+    the rows where a decision is ``due`` (elsewhere keep, 1). A driver who decides once per
+    interval at a phase the table does not show starts a change at a given step with the
+    probability of its decision falling there (1 / steps) times that of deciding to change: so
+    the head's per-step change probabilities × steps, their sum capped at 1, are the decision's."""
+    change = probs[:, 1:] * steps * np.asarray(due, dtype=bool)[:, None]
+    total = change.sum(axis=1, keepdims=True)
+    change = np.where(total > 1.0, change / np.maximum(total, 1e-300), change)
+    return np.column_stack([1.0 - change.sum(axis=1), change])
+
+
 def lane_features_from_arrays(neighbours: np.ndarray) -> np.ndarray:
     """The lane-change head's inputs, float32 ``(n, 10)``, from ``neighbours`` ``(n, 10)``: the
     table's values in :data:`LANE_INPUT_COLUMNS` order (gap m, relative speed m/s, NaN where the
@@ -215,6 +228,16 @@ REST_TOLERANCE = 1e-6
 #: s: a driver's rest after a lane change where the training table shows none with two
 #: (TrainConfig.lane_rest): SUMO's hold of a requested change (sim.base.LANE_CHANGE_HOLD).
 DEFAULT_LANE_REST = 1.0
+
+
+def decision_due(since_decision: np.ndarray, interval: float | None) -> np.ndarray:
+    """bool per vehicle: whether it decides on its lane at this step, ``interval`` s
+    (TrainConfig.lane_decision_interval) or more after its last decision (``since_decision``,
+    s; inf: none yet). Every step without an interval."""
+    if not interval:
+        return np.ones(np.shape(since_decision), dtype=bool)
+    # Times on a 0.1-s grid differ by float noise: a decision exactly ``interval`` after the last is due.
+    return ~(np.asarray(since_decision, dtype=np.float64) < interval - REST_TOLERANCE)
 
 
 def open_lane_sides(lane_raw: np.ndarray, speed: np.ndarray, since_change: np.ndarray | None, *, safety: bool,
