@@ -143,8 +143,13 @@ def test_crosscheck_on_lane_changing_writes_the_lane_change_rates(tmp_path, caps
     from driverstyle.types import LANE_CHANGE_COLUMNS
 
     sumo_rows = rows[rows["source"] == "sumo"].reset_index(drop=True)
+    # The ego decides every lane_decision_interval s from its first step (t 0 of its episode).
+    interval = model.config.lane_decision_interval
+    phase = (sumo_rows["t"] - sumo_rows.groupby(["driver_id", "episode_id"])["t"].transform("min")).to_numpy() / interval
+    since_decision = np.where(np.abs(phase - np.round(phase)) < 1e-6, np.inf, 0.5 * interval)
     probs = model.lane_change_probs(features_from_table(sumo_rows, history=model.config.history), lane_features_from_table(sumo_rows),
-                                    model.lookup(sumo_rows["driver_id"]), since_change=since_lane_change(sumo_rows))
+                                    model.lookup(sumo_rows["driver_id"]), since_change=since_lane_change(sumo_rows),
+                                    since_decision=since_decision)
     safe = safe_sides({c: sumo_rows[c].to_numpy(dtype=float) for c in LANE_CHANGE_COLUMNS}, sumo_rows["speed"].to_numpy())
     assert lc["sumo"]["expected_lane_changes"] == pytest.approx(float((probs[:, 1] * safe["left"] + probs[:, 2] * safe["right"]).sum()), rel=1e-3)
     for figures in lc.values():

@@ -164,26 +164,29 @@ def test_decisions_due_once_per_interval_with_the_per_step_probabilities_scaled_
 
 
 def test_a_head_with_a_decision_interval_decides_once_per_interval(recording, stylebc, tmp_path):
-    """The interval changes no training (the same seed: the same head) and no score of a table;
-    with decision times the head offers nothing between two decisions and interval / dt times
-    the per-step probabilities at one; the model file keeps it, and drive's controller decides
-    once per interval per vehicle: every learned change starts on the ego's 1-s grid."""
+    """1 s by default. The interval changes no training (the same seed: the same head) and no
+    score of a table; with decision times the head offers nothing between two decisions and
+    interval / dt times the per-step probabilities at one; the model file keeps it, and drive's
+    controller decides once per interval per vehicle: every learned change starts on the ego's
+    1-s grid."""
     from driverstyle.drive import drive
 
-    model = train(recording, config=TrainConfig(**SMALL, lane_decision_interval=1.0), progress=False)
-    assert model.config.lane_decision_interval == 1.0 and stylebc.config.lane_decision_interval is None
+    assert TrainConfig().lane_decision_interval == 1.0 and stylebc.config.lane_decision_interval == 1.0
+    model = train(recording, config=TrainConfig(**SMALL, lane_decision_interval=0.5), progress=False)
     features, lanes = _inputs(recording)
     index = model.lookup(recording["driver_id"])
+    # Without decision times (a table's rows), the per-step probabilities, as without an interval.
     per_step = stylebc.lane_change_probs(features, lanes, index)
     np.testing.assert_array_equal(model.lane_change_probs(features, lanes, index), per_step)
+    model, stepwise = (replace(stylebc, config=replace(stylebc.config, lane_decision_interval=v)) for v in (1.0, None))
     due = model.lane_change_probs(features, lanes, index, since_decision=np.full(len(lanes), np.inf))
     steps = round(1.0 / model.dt)
     np.testing.assert_allclose(due[:, 1:], np.minimum(per_step[:, 1:] * steps, 1.0), rtol=1e-12)
     assert (due[:, 1:] > per_step[:, 1:]).any()
     between = model.lane_change_probs(features, lanes, index, since_decision=np.full(len(lanes), 0.5))
     assert (between[:, 1:] == 0).all() and (between[:, 0] == 1.0).all()
-    # The per-step head ignores the decision times.
-    np.testing.assert_array_equal(stylebc.lane_change_probs(features, lanes, index, since_decision=np.full(len(lanes), 0.5)), per_step)
+    # A head without an interval ignores the decision times.
+    np.testing.assert_array_equal(stepwise.lane_change_probs(features, lanes, index, since_decision=np.full(len(lanes), 0.5)), per_step)
 
     path = tmp_path / "interval.pt"
     save(model, path)

@@ -128,8 +128,17 @@ class TrainConfig:
     # per interval at a phase the table does not show. A memoryless per-step draw waits at a
     # lasting opening as long as at a brief one: where a driver decides within a second of a
     # clear incentive, a per-step hazard of ~0.1 leaves a third of the openings still waiting
-    # after 1 s, and takes the change later and at other gaps than the driver did.
-    lane_decision_interval: float | None = None
+    # after 1 s, and takes the change later and at other gaps than the driver did. Chosen on
+    # validation rollouts (benchmarks/lane_changes.py --demos lc.parquet --rollout-seed S
+    # --rollouts 10 --simulate-vehicles 0 --train-set lane_decision_interval=X, lane_changing
+    # seed 0, S 500 / 600 / 700 / 800), by the rule fixed before the runs: the lowest sum of the
+    # 12 relative errors (rates, median lead and lag gaps; aggressive and conservative) over the
+    # four seeds. Per step (None) 79 / 74 / 69 / 90 %, 312 % in all; 0.5 s 76 / 56 / 101 / 116,
+    # 349 %; 1 s 74 / 53 / 79 / 103, 309 %. The totals differ by less than one seed's spread;
+    # the aggressive median lag gap, too long per step (+32 / +39 / +11 / +47 %), is closer
+    # with 1 s (+23 / +29 / +18 / +13 %). One second is also the decision interval of the
+    # built-in experts' MOBIL and highway-env's (LANE_CHANGE_DELAY).
+    lane_decision_interval: float | None = 1.0
     # The head's MOBIL inputs (observation.lane_incentive_features): per side the change's gain
     # in the driver's own and its new follower's acceleration, by the safety rule's IDM, beside
     # the raw gaps and speeds, so that a driver's politeness and threshold (how much of the new
