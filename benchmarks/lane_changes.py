@@ -23,7 +23,10 @@ expected learned requests per km (the rollouts' draw probabilities summed: a sec
 its rate, ``DriveResult.expected_lane_changes``) and its error in the paper's three
 car-following metrics (avg speed, mean gap, total distance) against the experts per style.
 ``--train-set FIELD=JSON`` trains both with a TrainConfig field changed, to compare settings on
-validation rollouts (``--rollout-seed``).
+validation rollouts (``--rollout-seed``). The same metrics where no lane change confounds them
+(``--no-car-following`` skips it): Style BC with the head and Style BC trained on the same table
+without it, each driver driven ``--rollouts`` times in ``car_following`` (one ego lane) against
+the experts on the same episodes.
 
 Then (``--simulate-vehicles N``, default 300; 0 skips it) Style BC's drivers of all three styles
 mixed drive ``simulate`` on a 10 km 3-lane highway at the scenario's 30 m/s limit (N cars,
@@ -36,7 +39,7 @@ lane changes the head's: per style the executed changes per km (``run.json``'s
                                       [--seed 0] [--style-file F.toml] [--table OUT.parquet]
                                       [--rollouts 10] [--rollout-seed N] [--demos IN.parquet] [--prior none|idm]
                                       [--train-set FIELD=JSON ...]
-                                      [--simulate-vehicles 300] [--simulate-duration 240]
+                                      [--simulate-vehicles 300] [--simulate-duration 240] [--no-car-following]
 """
 
 from __future__ import annotations
@@ -71,6 +74,8 @@ def main() -> int:
                     help="a TrainConfig field for both learned models, e.g. lane_class_power=0.5 or lane_incentive=true "
                          "(repeatable; default: train's), to compare settings on validation rollouts")
     ap.add_argument("--simulate-vehicles", type=int, default=300, help="cars on simulate's mixed-style highway (0: skip it)")
+    ap.add_argument("--no-car-following", dest="car_following", action="store_false",
+                    help="skip the car-following check in car_following (Style BC with and without the head)")
     ap.add_argument("--simulate-duration", type=float, default=240.0, help="s of simulate's mixed-style highway")
     args = ap.parse_args()
     args.train_set = train_settings(args.train_set)  # a bad one stops here, before any run
@@ -199,6 +204,8 @@ def _learned(table, demonstrated: dict, args, figures: dict) -> list[str]:
         for faster, slower in zip(present, present[1:]):
             if not by[faster]["per_km"] > by[slower]["per_km"]:
                 failures.append(f"stylebc: lane-change rate {faster} {by[faster]['per_km']:.2f}/km is not above {slower} {by[slower]['per_km']:.2f}/km")
+        if args.car_following:
+            failures += _car_following_alone(table, model, given, rollout_seed, args, figures)
     return failures
 
 
@@ -275,6 +282,38 @@ def _car_following_errors(experts, learned) -> list[dict]:
         if r["group"] in mine:
             out.append({"group": r["group"], **{k: mine[r["group"]][k] / r[k] - 1 for k in ("avg_speed", "mean_gap", "total_distance")}})
     return out
+
+
+def _car_following_alone(table, model, given: dict, rollout_seed: int, args, figures: dict) -> list[str]:
+    """The paper's three car-following metrics where no lane change confounds them: Style BC with
+    the head (``model``) and Style BC trained on the same table without it (``lane_changes``
+    False: what the drivers' car-following was before the head), each driver driven
+    ``args.rollouts`` times in ``car_following`` (one ego lane), against the experts on the same
+    episodes. In ``lane_changing`` a clone that changes lanes at another moment than its expert
+    meets another leader, and the metrics there mix that with the car-following. Printed, not
+    checked: the two trainings differ by more than the head (their losses share θ)."""
+    from driverstyle.drive import drive, drive_experts
+    from driverstyle.learn.recipe import default_config, learn
+
+    start = time.perf_counter()
+    plain = learn(table, algo="stylebc", config=default_config(table, algo="stylebc", **{**given, "lane_changes": False}), progress=False)
+    kwargs = dict(scenario="car_following", episodes=args.rollouts, duration=args.duration, seed=rollout_seed)
+    experts = drive_experts(model, list(model.driver_ids), **kwargs)
+    errors, failures = {}, []
+    for name, m in (("with the head", model), ("without it", plain)):
+        result = drive(m, all_drivers=True, progress=False, **kwargs)
+        errors[name] = _car_following_errors(experts.table, result.table)
+        if result.collisions:
+            failures.append(f"stylebc {name} in car_following: {result.collisions} collision(s)")
+    figures["stylebc_car_following_alone"] = errors
+    if not args.json:
+        print(f"\nthe paper's car-following metrics in car_following ({args.rollouts} x {args.duration:g} s per driver, seeds from "
+              f"{rollout_seed}; {time.perf_counter() - start:.0f} s), Style BC against the experts on the same episodes, per style "
+              "(avg speed / mean gap / distance):")
+        for name, rows in errors.items():
+            print(f"  {name:<14}" + "; ".join(f"{r['group']} {r['avg_speed']:+.1%} / {r['mean_gap']:+.1%} / {r['total_distance']:+.1%}"
+                                            for r in rows))
+    return failures
 
 
 def _simulate_mixed(model, args, figures: dict) -> list[str]:
