@@ -181,7 +181,9 @@ def test_a_head_with_a_decision_interval_decides_once_per_interval(recording, st
     model, stepwise = (replace(stylebc, config=replace(stylebc.config, lane_decision_interval=v)) for v in (1.0, None))
     due = model.lane_change_probs(features, lanes, index, since_decision=np.full(len(lanes), np.inf))
     steps = round(1.0 / model.dt)
-    np.testing.assert_allclose(due[:, 1:], np.minimum(per_step[:, 1:] * steps, 1.0), rtol=1e-12)
+    scaled = per_step[:, 1:] * steps
+    total = scaled.sum(axis=1, keepdims=True)
+    np.testing.assert_allclose(due[:, 1:], np.where(total > 1.0, scaled / np.maximum(total, 1e-300), scaled), rtol=1e-12)
     assert (due[:, 1:] > per_step[:, 1:]).any()
     between = model.lane_change_probs(features, lanes, index, since_decision=np.full(len(lanes), 0.5))
     assert (between[:, 1:] == 0).all() and (between[:, 0] == 1.0).all()

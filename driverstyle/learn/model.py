@@ -25,7 +25,7 @@ from driverstyle.learn.networks import (  # noqa: F401 - re-exported
 )
 from driverstyle.learn.observation import (
     FEATURE_NAMES, LANE_CLASSES, LANE_INPUT_COLUMNS, draw_lane_changes, episode_codes, features_from_table, lane_features_from_table, lane_labels_from_table,
-    decision_due, open_lane_sides, per_decision_probs, since_lane_change,
+    REST_TOLERANCE, decision_due, open_lane_sides, per_decision_probs, since_lane_change,
 )
 from driverstyle.types import DriverstyleError, UnknownDriverError
 
@@ -206,7 +206,8 @@ class StyleBCModel:
                 probs = probs + torch.as_tensor(weights, dtype=probs.dtype)[:, None] * (style - probs)
         probs = probs.numpy().astype(np.float64)
         if since_decision is not None and self.config.lane_decision_interval:
-            steps = max(1.0, self.config.lane_decision_interval / self.dt)
+            # The steps from one decision to the next (decision_due's: the first step at or past the interval).
+            steps = max(1, math.ceil(self.config.lane_decision_interval / self.dt - REST_TOLERANCE))
             probs = per_decision_probs(probs, self.lane_decision_due(since_decision), steps)
         return probs
 
