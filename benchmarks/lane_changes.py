@@ -290,8 +290,9 @@ def _car_following_alone(table, model, given: dict, rollout_seed: int, args, fig
     False: what the drivers' car-following was before the head), each driver driven
     ``args.rollouts`` times in ``car_following`` (one ego lane), against the experts on the same
     episodes. In ``lane_changing`` a clone that changes lanes at another moment than its expert
-    meets another leader, and the metrics there mix that with the car-following. Printed, not
-    checked: the two trainings differ by more than the head (their losses share θ)."""
+    meets another leader, and the metrics there mix that with the car-following. The metrics are
+    printed, not checked (the two trainings differ by more than the head: their losses share θ);
+    a collision is a failure."""
     from driverstyle.drive import drive, drive_experts
     from driverstyle.learn.recipe import default_config, learn
 

@@ -51,7 +51,7 @@ class PolicyController:
         # every TrainConfig.lane_decision_interval s, at the vehicle's own phase from its first step.
         self._decided_at: np.ndarray | None = None
         # The expected number of learned lane-change requests so far, summed over the vehicles
-        # and steps (each step's left and right probabilities where the safety rule passes the
+        # and steps (each step's, or decision's, left and right probabilities where the safety rule passes the
         # side and the simulator takes a request, FollowerState.lane_change_ready): the count's
         # compensator, whose mean is the count's (a second estimate of the rate, not a more
         # precise one: the path after a change moves it as much as the count).
@@ -94,7 +94,8 @@ class PolicyController:
             return None
         lanes = lane_features_from_arrays(np.column_stack([state.neighbours[c] for c in LANE_INPUT_COLUMNS]))
         lane = np.asarray(state.lane)
-        if self._lane_seen is None or len(lane) != len(self._lane_seen):
+        # New vehicles, or a controller driving a new episode (its clock restarts): no history.
+        if self._lane_seen is None or len(lane) != len(self._lane_seen) or state.t < self._t_seen:
             self._changed_at = np.full(len(lane), -np.inf)
             self._decided_at = np.full(len(lane), -np.inf)
         else:

@@ -189,10 +189,20 @@ def test_a_head_with_a_decision_interval_decides_once_per_interval(recording, st
     assert (between[:, 1:] == 0).all() and (between[:, 0] == 1.0).all()
     # A head without an interval ignores the decision times.
     np.testing.assert_array_equal(stepwise.lane_change_probs(features, lanes, index, since_decision=np.full(len(lanes), 0.5)), per_step)
+    # An interval that is no multiple of dt scales by the steps decision_due counts (0.25 s: every 3rd step).
+    quarter = replace(stylebc, config=replace(stylebc.config, lane_decision_interval=0.25))
+    assert quarter.lane_decision_due(np.array([0.2, 0.3])).tolist() == [False, True]
+    tiny = per_step[:, 1:].sum(axis=1) < 0.3
+    np.testing.assert_allclose(quarter.lane_change_probs(features, lanes, index, since_decision=np.full(len(lanes), np.inf))[tiny, 1:],
+                               3 * per_step[tiny, 1:], rtol=1e-12)
+    # Decision times must be one per vehicle, none NaN (a NaN would decide every step at the scaled probability).
+    for bad in (np.full(len(lanes), np.nan), np.full(1, np.inf)):
+        with pytest.raises(DriverstyleError, match="since_decision"):
+            model.lane_change_probs(features, lanes, index, since_decision=bad)
 
     path = tmp_path / "interval.pt"
-    save(model, path)
-    assert load(path).config.lane_decision_interval == 1.0
+    save(quarter, path)
+    assert load(path).config.lane_decision_interval == 0.25
     # A file written before the interval decided once per step, whatever the default.
     import torch
 

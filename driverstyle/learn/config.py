@@ -123,8 +123,8 @@ class TrainConfig:
     # s between two lane-change decisions of one driver at run time (None: one per step of the
     # table). The head learns per-step probabilities as without it; a controller then draws one
     # decision per vehicle every interval, at the vehicle's own phase (from its first controlled
-    # step), with the per-step change probabilities × interval / dt
-    # (observation.per_decision_probs). That is the per-step table of a driver who decides once
+    # step), with the per-step change probabilities × the steps per interval (interval / dt,
+    # rounded up; observation.per_decision_probs). That is the per-step table of a driver who decides once
     # per interval at a phase the table does not show. A memoryless per-step draw waits at a
     # lasting opening as long as at a brief one: where a driver decides within a second of a
     # clear incentive, a per-step hazard of ~0.1 leaves a third of the openings still waiting

@@ -206,9 +206,14 @@ class StyleBCModel:
                 probs = probs + torch.as_tensor(weights, dtype=probs.dtype)[:, None] * (style - probs)
         probs = probs.numpy().astype(np.float64)
         if since_decision is not None and self.config.lane_decision_interval:
-            # The steps from one decision to the next (decision_due's: the first step at or past the interval).
-            steps = max(1, math.ceil(self.config.lane_decision_interval / self.dt - REST_TOLERANCE))
-            probs = per_decision_probs(probs, self.lane_decision_due(since_decision), steps)
+            since = np.atleast_1d(np.asarray(since_decision, dtype=np.float64))
+            if since.shape != (len(obs),) or np.isnan(since).any():
+                raise DriverstyleError(f"since_decision must be {len(obs)} times in s (inf: no decision yet), none NaN; got shape {since.shape}"
+                                       + (" with NaN" if since.shape == (len(obs),) else ""))
+            # The steps from one decision to the next, as decision_due counts them: the first
+            # step at or past the interval, within its tolerance in seconds.
+            steps = max(1, math.ceil((self.config.lane_decision_interval - REST_TOLERANCE) / self.dt))
+            probs = per_decision_probs(probs, self.lane_decision_due(since), steps)
         return probs
 
     def lane_decision_due(self, since_decision: np.ndarray) -> np.ndarray:
@@ -223,9 +228,10 @@ class StyleBCModel:
                             rule_inputs: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
         """One lane-change decision per vehicle for this step: −1 right, 0 keep, +1 left (int64),
         drawn from :meth:`lane_change_probs` with ``rng`` (seeded by the caller). A draw, not the
-        argmax: a lane change is a rare event of a few per cent per step at most, so the argmax
-        would nearly always keep the lane, while the draw reproduces the learned rate per step
-        (call it once per :attr:`dt` of simulated time); ``since_change``, ``since_decision`` and
+        argmax: a lane change is a rare event of a few per cent per step (or decision) at most, so
+        the argmax would nearly always keep the lane, while the draw reproduces the learned rate
+        (call it once per :attr:`dt` of simulated time, with ``since_decision`` where the config
+        has a ``lane_decision_interval``); ``since_change``, ``since_decision`` and
         ``rule_inputs`` as there."""
         return draw_lane_changes(self.lane_change_probs(features, lane_features, driver_index, since_change=since_change,
                                                         since_decision=since_decision, rule_inputs=rule_inputs), rng)

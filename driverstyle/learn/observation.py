@@ -79,7 +79,8 @@ def draw_lane_changes(probs: np.ndarray, rng: np.random.Generator) -> np.ndarray
 
 def per_decision_probs(probs: np.ndarray, due: np.ndarray, steps: float) -> np.ndarray:
     """Per-step probabilities ``probs`` (n × 3 over :data:`LANE_CLASSES`) as those of one
-    decision every ``steps`` steps (TrainConfig.lane_decision_interval over the table's dt), on
+    decision every ``steps`` steps (TrainConfig.lane_decision_interval over the table's dt,
+    rounded up), on
     the rows where a decision is ``due`` (elsewhere keep, 1). A driver who decides once per
     interval at a phase the table does not show starts a change at a given step with the
     probability of its decision falling there (1 / steps) times that of deciding to change: so
