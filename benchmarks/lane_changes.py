@@ -78,7 +78,7 @@ def main() -> int:
                     help="skip the car-following check in car_following (Style BC with and without the head)")
     ap.add_argument("--simulate-duration", type=float, default=240.0, help="s of simulate's mixed-style highway")
     args = ap.parse_args()
-    args.train_set = train_settings(args.train_set)  # a bad one stops here, before any run
+    args.train_set = train_settings(args.train_set, prior=args.prior)  # a bad one stops here, before any run
 
     start = time.perf_counter()
     if args.demos:
@@ -246,8 +246,10 @@ def gap_ratio_intervals(experts, learned, *, resamples: int = 2000, seed: int = 
     return out
 
 
-def train_settings(items: list[str]) -> dict:
-    """``--train-set FIELD=JSON`` items as TrainConfig overrides; a bad one stops the run in one line."""
+def train_settings(items: list[str], *, prior: str | None = None) -> dict:
+    """``--train-set FIELD=JSON`` items as TrainConfig overrides; a bad one stops the run in one line.
+    Checked with the policy's ``prior`` (None: ``default_config``'s for Style BC and BC, "idm"),
+    since some settings hold only with one (``lane_own_gain="driver"`` needs the idm prior)."""
     from dataclasses import fields
 
     from driverstyle.learn.config import TrainConfig
@@ -265,7 +267,7 @@ def train_settings(items: list[str]) -> dict:
             raise SystemExit(f"{sys.argv[0]}: --train-set {item!r}: expected FIELD=JSON with a TrainConfig field "
                              f"({', '.join(sorted(known))}), e.g. lane_class_power=0.5")
     try:  # a value TrainConfig refuses, before any run
-        TrainConfig(**out)
+        TrainConfig(**{"prior": prior or "idm", **out})
     except DriverstyleError as exc:
         raise SystemExit(f"{sys.argv[0]}: --train-set: {exc}") from None
     return out

@@ -92,7 +92,7 @@ def main() -> int:
     ap.add_argument("--experts-rollouts", type=int, default=10, help="rollouts of 60 s per driver with --experts-seed")
     ap.add_argument("--train-set", action="append", default=[], metavar="FIELD=JSON", help="a TrainConfig field changed (repeatable)")
     args = ap.parse_args()
-    settings = train_settings(args.train_set)  # a bad one stops here, before any run
+    settings = train_settings(args.train_set, prior=args.prior)  # a bad one stops here, before any run
     table = read_table(args.table)
     fit, val = (table, None) if args.experts_seed is not None else split_by_episode(table)
     given = {k: v for k, v in (("prior", args.prior), ("epochs", args.epochs), ("seed", args.seed)) if v is not None}
