@@ -198,6 +198,10 @@ class TrainConfig:
     # the sum of the 12 relative errors (rates, median lead and lag gaps, aggressive and
     # conservative) at seeds 500 / 600 / 700 / 800 was 95 / 71 / 75 / 108 % for "driver"
     # against 79 / 74 / 69 / 90 % for "reference" (350 against 312 %), so "reference" stays.
+    # With the 1-s decision interval (the same command): "driver" 72 / 85 / 86 / 59 %, 302 %,
+    # against "reference" 74 / 53 / 79 / 103 %, 309 %; per seed −2 / +32 / +7 / −44 points, a
+    # mean of −2 ± 16: no difference shown. Not switched: a default change needs the test,
+    # simulate and highway-env runs redone, left for the next session.
     lane_own_gain: str = "reference"
     log_std_min: float = -5.0  # clamp of the policy's log standard deviation, normalised accel units
     log_std_max: float = 2.0
