@@ -201,7 +201,10 @@ class TrainConfig:
     # With the 1-s decision interval (the same command): "driver" 72 / 85 / 86 / 59 %, 302 %,
     # against "reference" 74 / 53 / 79 / 103 %, 309 %; per seed −2 / +32 / +7 / −44 points, a
     # mean of −2 ± 16: no difference shown. Not switched: a default change needs the test,
-    # simulate and highway-env runs redone, left for the next session.
+    # simulate and highway-env runs redone, left for the next session. Seen on those runs so far
+    # (test seeds, not a choice): every lane_changes.py check passes (error sum 35 against 36 %),
+    # but simulate has 1 emergency braking (the default 0) and in the highway-env benchmark a
+    # keep_speed driver changed lanes (2 in 48 SUMO episodes; the default's keep_speed none).
     lane_own_gain: str = "reference"
     log_std_min: float = -5.0  # clamp of the policy's log standard deviation, normalised accel units
     log_std_max: float = 2.0
