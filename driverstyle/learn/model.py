@@ -25,7 +25,7 @@ from driverstyle.learn.networks import (  # noqa: F401 - re-exported
 )
 from driverstyle.learn.observation import (
     FEATURE_NAMES, LANE_CLASSES, LANE_INPUT_COLUMNS, draw_lane_changes, episode_codes, features_from_table, lane_features_from_table, lane_labels_from_table,
-    REST_TOLERANCE, decision_due, open_lane_sides, per_decision_probs, since_lane_change,
+    decision_due, decision_steps, open_lane_sides, per_decision_probs, since_lane_change,
 )
 from driverstyle.types import DriverstyleError, UnknownDriverError
 
@@ -208,11 +208,9 @@ class StyleBCModel:
         if since_decision is not None and self.config.lane_decision_interval:
             since = np.atleast_1d(np.asarray(since_decision, dtype=np.float64))
             if since.shape != (len(obs),) or np.isnan(since).any():
-                raise DriverstyleError(f"since_decision must be {len(obs)} times in s (inf: no decision yet), none NaN; got shape {since.shape}"
-                                       + (" with NaN" if since.shape == (len(obs),) else ""))
-            # The steps from one decision to the next, as decision_due counts them: the first
-            # step at or past the interval, within its tolerance in seconds.
-            steps = max(1, math.ceil((self.config.lane_decision_interval - REST_TOLERANCE) / self.dt))
+                raise DriverstyleError(f"since_decision must be {len(obs)} times in s, none NaN (inf: no decision yet); "
+                                       f"got shape {since.shape}, {int(np.isnan(since).sum())} NaN")
+            steps = decision_steps(self.config.lane_decision_interval, self.dt)
             probs = per_decision_probs(probs, self.lane_decision_due(since), steps)
         return probs
 

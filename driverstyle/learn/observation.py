@@ -9,6 +9,8 @@ whichever simulator or dataset produced the rows.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pandas as pd
 
@@ -79,9 +81,8 @@ def draw_lane_changes(probs: np.ndarray, rng: np.random.Generator) -> np.ndarray
 
 def per_decision_probs(probs: np.ndarray, due: np.ndarray, steps: float) -> np.ndarray:
     """Per-step probabilities ``probs`` (n × 3 over :data:`LANE_CLASSES`) as those of one
-    decision every ``steps`` steps (TrainConfig.lane_decision_interval over the table's dt,
-    rounded up), on
-    the rows where a decision is ``due`` (elsewhere keep, 1). A driver who decides once per
+    decision every ``steps`` steps (:func:`decision_steps`), on the rows where a decision is
+    ``due`` (elsewhere keep, 1). A driver who decides once per
     interval at a phase the table does not show starts a change at a given step with the
     probability of its decision falling there (1 / steps) times that of deciding to change: so
     the head's per-step change probabilities × steps, their sum capped at 1, are the decision's."""
@@ -239,6 +240,12 @@ def decision_due(since_decision: np.ndarray, interval: float | None) -> np.ndarr
         return np.ones(np.shape(since_decision), dtype=bool)
     # Times on a 0.1-s grid differ by float noise: a decision exactly ``interval`` after the last is due.
     return ~(np.asarray(since_decision, dtype=np.float64) < interval - REST_TOLERANCE)
+
+
+def decision_steps(interval: float, dt: float) -> int:
+    """Steps of ``dt`` s from one decision to the next as :func:`decision_due` counts them: the
+    first step at or past ``interval`` s, within the same tolerance in seconds (at least 1)."""
+    return max(1, math.ceil((interval - REST_TOLERANCE) / dt))
 
 
 def open_lane_sides(lane_raw: np.ndarray, speed: np.ndarray, since_change: np.ndarray | None, *, safety: bool,
